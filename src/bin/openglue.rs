@@ -1,0 +1,268 @@
+//! The `openglue` command line.
+//!
+//! Errors are printed as `error: …` on stderr with exit status 1 (2 for usage errors); outputs are
+//! written to a temporary file beside the target and renamed into place, so an interrupted run
+//! never leaves a truncated file, and an output path that names an input is refused.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use openglue::features::Features;
+use openglue::nn::weights::{load_weights, save_safetensors};
+use openglue::nn::{AttentionKind, ConfigHints, MatcherConfig, OpenGlue};
+use openglue::safetensors_io::{write_safetensors, OwnedTensor};
+use openglue::{Error, Real};
+use serde::Serialize;
+
+#[derive(Parser)]
+#[command(name = "openglue", version, about = "OpenGlue image matching in pure Rust")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Match two features files with an OpenGlue model and write the matches as JSON.
+    MatchFeatures(MatchFeaturesArgs),
+    /// Convert a Lightning .ckpt / .pth / safetensors model to safetensors with its full config.
+    Convert(ConvertArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum AttentionArg {
+    Softmax,
+    Linear,
+    FavorRelu,
+    FavorSoftmax,
+}
+
+impl From<AttentionArg> for AttentionKind {
+    fn from(a: AttentionArg) -> Self {
+        match a {
+            AttentionArg::Softmax => AttentionKind::Softmax,
+            AttentionArg::Linear => AttentionKind::Linear,
+            AttentionArg::FavorRelu => AttentionKind::FavorRelu,
+            AttentionArg::FavorSoftmax => AttentionKind::FavorSoftmax,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum Precision {
+    F32,
+    F64,
+}
+
+/// What the weights' shapes cannot tell.
+#[derive(Args)]
+struct ModelFlags {
+    /// Attention kind [default: from the file's stored config, else softmax (favor_relu when the
+    /// weights hold FAVOR projection matrices)].
+    #[arg(long, value_enum)]
+    attention: Option<AttentionArg>,
+    /// Number of attention heads [default: stored config, else 4; FAVOR weights imply it].
+    #[arg(long)]
+    heads: Option<usize>,
+    /// The model was trained with offset attention (message input [x − m, m]).
+    #[arg(long)]
+    use_offset: bool,
+    /// The model was trained with log-transformed responses, log(response + 0.1).
+    #[arg(long)]
+    log_response: bool,
+}
+
+impl ModelFlags {
+    fn hints(&self) -> ConfigHints {
+        ConfigHints {
+            attention: self.attention.map(Into::into),
+            num_heads: self.heads,
+            use_offset: self.use_offset.then_some(true),
+            log_response: self.log_response.then_some(true),
+            ..Default::default()
+        }
+    }
+}
+
+#[derive(Args)]
+struct MatchFeaturesArgs {
+    /// Model weights: safetensors, Lightning .ckpt or .pth.
+    #[arg(long)]
+    weights: PathBuf,
+    /// Features of image 0 (safetensors features file).
+    #[arg(long)]
+    features0: PathBuf,
+    /// Features of image 1.
+    #[arg(long)]
+    features1: PathBuf,
+    #[command(flatten)]
+    model: ModelFlags,
+    /// Confidence a mutual match must exceed [default: stored config, else 0.2].
+    #[arg(long)]
+    match_threshold: Option<f64>,
+    /// Also write the (M+1)×(N+1) log assignment as safetensors (tensor `log_assignment`, f32).
+    #[arg(long)]
+    dump_scores: Option<PathBuf>,
+    /// Arithmetic of the matcher: f32 (as PyTorch) or f64 (for auditing rounding error).
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
+    /// Output JSON: matches0, matching_scores0, matches1, matching_scores1.
+    #[arg(long, short)]
+    output: PathBuf,
+}
+
+#[derive(Args)]
+struct ConvertArgs {
+    /// Input weights (Lightning .ckpt, .pth or safetensors).
+    input: PathBuf,
+    #[command(flatten)]
+    model: ModelFlags,
+    /// Output safetensors file.
+    #[arg(long, short)]
+    output: PathBuf,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::MatchFeatures(a) => match_features(a),
+        Command::Convert(a) => convert(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, Error> {
+    std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), message: format!("cannot read: {e}") })
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), message: format!("cannot write: {e}") };
+    let name = path.file_name().ok_or_else(|| Error::Io {
+        path: path.display().to_string(),
+        message: "not a file path".into(),
+    })?;
+    let tmp = path.with_file_name(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        io(e)
+    })
+}
+
+/// Refuses outputs that would overwrite an input.
+fn check_outputs(inputs: &[&Path], outputs: &[&Path]) -> Result<(), Error> {
+    let canon = |p: &Path| std::fs::canonicalize(p).ok();
+    for o in outputs {
+        let Some(co) = canon(o) else { continue };
+        for i in inputs {
+            if canon(i).as_ref() == Some(&co) {
+                return Err(Error::Io {
+                    path: o.display().to_string(),
+                    message: "output path is also an input; refusing to overwrite it".into(),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+fn load_features(path: &Path) -> Result<Features, Error> {
+    let src = path.display().to_string();
+    Features::from_safetensors(&read(path)?, &src)
+}
+
+#[derive(Serialize)]
+struct MatchesJson<'a> {
+    matches0: &'a [i64],
+    matching_scores0: &'a [f64],
+    matches1: &'a [i64],
+    matching_scores1: &'a [f64],
+    num_matches: usize,
+    precision: &'static str,
+    config: &'a MatcherConfig,
+}
+
+fn match_features(a: MatchFeaturesArgs) -> Result<(), Error> {
+    let mut outputs = vec![a.output.as_path()];
+    if let Some(d) = &a.dump_scores {
+        outputs.push(d.as_path());
+    }
+    check_outputs(&[&a.weights, &a.features0, &a.features1], &outputs)?;
+    let mut hints = a.model.hints();
+    hints.match_threshold = a.match_threshold;
+    let weights = read(&a.weights)?;
+    let wsrc = a.weights.display().to_string();
+    let f0 = load_features(&a.features0)?;
+    let f1 = load_features(&a.features1)?;
+    match a.precision {
+        Precision::F32 => run_match::<f32>(&a, &weights, &wsrc, &hints, &f0, &f1),
+        Precision::F64 => run_match::<f64>(&a, &weights, &wsrc, &hints, &f0, &f1),
+    }
+}
+
+fn run_match<T: Real>(
+    a: &MatchFeaturesArgs,
+    weights: &[u8],
+    wsrc: &str,
+    hints: &ConfigHints,
+    f0: &Features,
+    f1: &Features,
+) -> Result<(), Error> {
+    let model = OpenGlue::<T>::from_bytes(weights, wsrc, hints)?;
+    let out = model.match_features(f0, f1).map_err(|e| match e {
+        Error::Mismatch { what, message } => {
+            Error::Mismatch { what: format!("{what} ({} vs {})", a.features0.display(), a.features1.display()), message }
+        }
+        e => e,
+    })?;
+    if let Some(path) = &a.dump_scores {
+        let (r, c) = out.log_assignment.dim();
+        let values = out.log_assignment.iter().map(|v| v.to_f32().unwrap_or(f32::NAN));
+        let bytes = write_safetensors(vec![("log_assignment".into(), OwnedTensor::f32(vec![r, c], values))], None)?;
+        write_atomic(path, &bytes)?;
+    }
+    let m = &out.matches;
+    let json = MatchesJson {
+        matches0: &m.matches0,
+        matching_scores0: &m.matching_scores0,
+        matches1: &m.matches1,
+        matching_scores1: &m.matching_scores1,
+        num_matches: m.matches0.iter().filter(|&&j| j >= 0).count(),
+        precision: T::NAME,
+        config: &model.config,
+    };
+    let text = serde_json::to_string_pretty(&json).expect("matches serialise");
+    write_atomic(&a.output, text.as_bytes())
+}
+
+fn convert(a: ConvertArgs) -> Result<(), Error> {
+    check_outputs(&[&a.input], &[&a.output])?;
+    let src = a.input.display().to_string();
+    let w = load_weights(&read(&a.input)?, &src)?;
+    let config = MatcherConfig::infer(&w.state_dict, w.config.as_ref(), &a.model.hints())?;
+    // Build the model once so that every tensor shape is checked before anything is written.
+    OpenGlue::<f32>::from_state_dict(&w.state_dict, config.clone())?;
+    let bytes = save_safetensors(&w.state_dict, &config)?;
+    write_atomic(&a.output, &bytes)?;
+    eprintln!(
+        "wrote {} ({} tensors; D={}, {} stages, {} heads, {} attention, side info {}, residual {}, use_offset {})",
+        a.output.display(),
+        w.state_dict.tensors.len(),
+        config.descriptor_dim,
+        config.num_stages,
+        config.num_heads,
+        config.attention.name(),
+        config.side_info.name(),
+        config.residual,
+        config.use_offset
+    );
+    Ok(())
+}

@@ -1,0 +1,85 @@
+//! Reading model weights: safetensors (optionally with a stored [`MatcherConfig`]), and PyTorch
+//! checkpoints — Lightning `.ckpt` and plain `.pth` state dicts — through a safe pickle reader.
+
+pub mod random;
+pub mod tensor;
+pub mod torch;
+
+use std::collections::HashMap;
+
+pub use tensor::{StateDict, Tensor};
+
+use crate::error::{Error, Result};
+use crate::nn::config::{MatcherConfig, CONFIG_METADATA_KEY};
+use crate::safetensors_io::{looks_like_safetensors, read_safetensors, write_safetensors, OwnedTensor};
+
+/// A state dict and, for converted safetensors files, the config stored with it.
+#[derive(Debug, Clone)]
+pub struct LoadedWeights {
+    pub state_dict: StateDict,
+    pub config: Option<MatcherConfig>,
+}
+
+/// The prefix OpenGlue's Lightning module puts before the matcher's keys.
+pub const LIGHTNING_PREFIX: &str = "superglue.";
+
+/// Reads weights from memory, telling the format from the bytes: safetensors, or a torch zip
+/// archive (Lightning `.ckpt`: its `state_dict`, keys with the `superglue.` prefix; `.pth`: a plain
+/// state dict). Keys under `superglue.` are kept with the prefix removed and all other keys are
+/// dropped when any key has that prefix.
+pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
+    let (sd, config) = if torch::is_zip(bytes) {
+        (torch::read_torch_checkpoint(bytes, source)?, None)
+    } else if looks_like_safetensors(bytes) {
+        let c = read_safetensors(bytes, source)?;
+        let config = match c.metadata.get(CONFIG_METADATA_KEY) {
+            Some(json) => Some(serde_json::from_str::<MatcherConfig>(json).map_err(|e| {
+                Error::format(source, format!("metadata '{CONFIG_METADATA_KEY}' is not a valid config: {e}"))
+            })?),
+            None => None,
+        };
+        (StateDict { source: source.into(), tensors: c.tensors }, config)
+    } else if bytes.is_empty() {
+        return Err(Error::format(source, "the weights file is empty"));
+    } else if bytes[0] == 0x80 {
+        return Err(Error::format(
+            source,
+            "this looks like a legacy (pre-1.6, non-zip) torch.save file; re-save it with a current PyTorch \
+             (torch.save(torch.load(f), f)) or convert it to safetensors",
+        ));
+    } else {
+        return Err(Error::format(
+            source,
+            "unrecognised weights format: expected safetensors or a PyTorch zip checkpoint (.ckpt/.pth)",
+        ));
+    };
+    let sd = if sd.tensors.keys().any(|k| k.starts_with(LIGHTNING_PREFIX)) { sd.strip_prefix(LIGHTNING_PREFIX) } else { sd };
+    if sd.tensors.is_empty() {
+        return Err(Error::format(source, "the file holds no tensors"));
+    }
+    Ok(LoadedWeights { state_dict: sd, config })
+}
+
+/// Serialises a state dict and its config as safetensors (what `openglue convert` writes). Tensors
+/// whose values are all exact in f32 are stored as F32 (`num_batches_tracked` as I64), others as
+/// F64, so converting never changes a value.
+pub fn save_safetensors(sd: &StateDict, config: &MatcherConfig) -> Result<Vec<u8>> {
+    let tensors = sd
+        .tensors
+        .iter()
+        .map(|(k, t)| {
+            let owned = if k.ends_with("num_batches_tracked") && t.data.iter().all(|v| v.fract() == 0.0) {
+                OwnedTensor::i64(t.shape.clone(), t.data.iter().map(|&v| v as i64))
+            } else if t.data.iter().all(|&v| (v as f32) as f64 == v || v.is_nan()) {
+                OwnedTensor::f32(t.shape.clone(), t.data.iter().map(|&v| v as f32))
+            } else {
+                OwnedTensor::f64(t.shape.clone(), t.data.iter().copied())
+            };
+            (k.clone(), owned)
+        })
+        .collect();
+    let mut meta = HashMap::new();
+    meta.insert(CONFIG_METADATA_KEY.to_string(), serde_json::to_string(config).expect("config serialises"));
+    meta.insert("format".to_string(), "openglue-rs matcher weights".to_string());
+    write_safetensors(tensors, Some(meta))
+}

@@ -1,0 +1,132 @@
+//! Reading and writing safetensors files (weights, features, score dumps) through the `safetensors`
+//! crate, with values widened to f64 on read.
+
+use std::collections::{BTreeMap, HashMap};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::error::{Error, Result};
+use crate::nn::weights::Tensor;
+
+/// The tensors of a safetensors file (widened to f64) and its `__metadata__` strings.
+pub struct SafetensorsContents {
+    pub tensors: BTreeMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+}
+
+/// True when `bytes` start like a safetensors file (8-byte little-endian header length, then `{`).
+pub fn looks_like_safetensors(bytes: &[u8]) -> bool {
+    if bytes.len() < 9 {
+        return false;
+    }
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+    n >= 2 && n <= (bytes.len() as u64 - 8) && bytes[8] == b'{'
+}
+
+/// Parses a safetensors file. Integer, boolean and float tensors are widened to f64 (exact for all
+/// but 64-bit integers beyond 2^53, which are rejected).
+pub fn read_safetensors(bytes: &[u8], source: &str) -> Result<SafetensorsContents> {
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| Error::format(source, format!("not a valid safetensors file: {e}")))?;
+    let (_, meta) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::format(source, format!("not a valid safetensors file: {e}")))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.iter() {
+        let data = widen(&view).map_err(|m| Error::format(source, format!("tensor '{name}': {m}")))?;
+        tensors.insert(name.to_string(), Tensor::new(view.shape().to_vec(), data));
+    }
+    Ok(SafetensorsContents { tensors, metadata })
+}
+
+fn widen(view: &TensorView<'_>) -> std::result::Result<Vec<f64>, String> {
+    let d = view.data();
+    macro_rules! conv {
+        ($t:ty, $n:expr, $f:expr) => {
+            d.chunks_exact($n).map(|c| $f(<$t>::from_le_bytes(c.try_into().unwrap()))).collect()
+        };
+    }
+    Ok(match view.dtype() {
+        Dtype::F32 => conv!(f32, 4, |v: f32| v as f64),
+        Dtype::F64 => conv!(f64, 8, |v: f64| v),
+        Dtype::F16 => conv!(u16, 2, f16_to_f64),
+        Dtype::BF16 => conv!(u16, 2, |v: u16| f32::from_bits((v as u32) << 16) as f64),
+        Dtype::I8 => d.iter().map(|&v| v as i8 as f64).collect(),
+        Dtype::U8 => d.iter().map(|&v| v as f64).collect(),
+        Dtype::BOOL => d.iter().map(|&v| (v != 0) as u8 as f64).collect(),
+        Dtype::I16 => conv!(i16, 2, |v: i16| v as f64),
+        Dtype::U16 => conv!(u16, 2, |v: u16| v as f64),
+        Dtype::I32 => conv!(i32, 4, |v: i32| v as f64),
+        Dtype::U32 => conv!(u32, 4, |v: u32| v as f64),
+        Dtype::I64 => {
+            let v: Vec<i64> = conv!(i64, 8, |v: i64| v);
+            if v.iter().any(|x| x.unsigned_abs() > (1u64 << 53)) {
+                return Err("int64 value beyond 2^53 cannot be represented".into());
+            }
+            v.into_iter().map(|x| x as f64).collect()
+        }
+        Dtype::U64 => {
+            let v: Vec<u64> = conv!(u64, 8, |v: u64| v);
+            if v.iter().any(|&x| x > (1u64 << 53)) {
+                return Err("uint64 value beyond 2^53 cannot be represented".into());
+            }
+            v.into_iter().map(|x| x as f64).collect()
+        }
+        other => return Err(format!("unsupported dtype {other:?}")),
+    })
+}
+
+/// IEEE binary16 → f64 (exact).
+pub fn f16_to_f64(h: u16) -> f64 {
+    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
+    let exp = ((h >> 10) & 0x1f) as i32;
+    let frac = (h & 0x3ff) as f64;
+    sign * match exp {
+        0 => frac * 2f64.powi(-24),
+        31 => {
+            if frac == 0.0 {
+                f64::INFINITY
+            } else {
+                f64::NAN
+            }
+        }
+        e => (1.0 + frac / 1024.0) * 2f64.powi(e - 15),
+    }
+}
+
+/// One tensor to write: dtype, shape and little-endian bytes.
+pub struct OwnedTensor {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub bytes: Vec<u8>,
+}
+
+impl OwnedTensor {
+    pub fn f32(shape: Vec<usize>, values: impl IntoIterator<Item = f32>) -> Self {
+        let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
+        OwnedTensor { dtype: Dtype::F32, shape, bytes }
+    }
+    pub fn f64(shape: Vec<usize>, values: impl IntoIterator<Item = f64>) -> Self {
+        let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
+        OwnedTensor { dtype: Dtype::F64, shape, bytes }
+    }
+    pub fn i64(shape: Vec<usize>, values: impl IntoIterator<Item = i64>) -> Self {
+        let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
+        OwnedTensor { dtype: Dtype::I64, shape, bytes }
+    }
+}
+
+/// Serialises tensors (sorted by name, as the format requires) and optional metadata.
+pub fn write_safetensors(
+    tensors: Vec<(String, OwnedTensor)>,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
+    let mut views = Vec::with_capacity(tensors.len());
+    for (name, t) in &tensors {
+        let v = TensorView::new(t.dtype, t.shape.clone(), &t.bytes)
+            .map_err(|e| Error::format("<output>", format!("tensor '{name}': {e}")))?;
+        views.push((name.clone(), v));
+    }
+    safetensors::tensor::serialize(views, metadata)
+        .map_err(|e| Error::format("<output>", format!("cannot serialise safetensors: {e}")))
+}
