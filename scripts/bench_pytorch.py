@@ -148,7 +148,7 @@ def worker(args):
     peak = peak_rss_mb()
     print(json.dumps({"impl": impl, "D": d, "N": n, "M": m, "stages": STAGES, "heads": HEADS,
                       "threads": torch.get_num_threads(), "seconds": round(sec, 4),
-                      "runs_s": [round(t, 4) for t in times], "gflop": round(gf, 3),
+                      "runs_s": [round(t, 4) for t in times], "min_s": round(min(times), 4), "gflop": round(gf, 3),
                       "gflops_rate": round(gf / sec, 2), "peak_rss_mb": round(peak, 1),
                       "rss_after_setup_mb": round(rss_setup, 1),
                       "peak_rss_delta_mb": round(peak - rss_setup, 1),

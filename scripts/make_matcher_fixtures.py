@@ -197,6 +197,12 @@ def make_features(seed, m, n, dim, side_method):
                 break
         xy0[i], xy1[i] = p, u
         a1[i] = jac @ a0[i]
+        # keep both frames of a planted pair within the 2-40 px scale range (same factor on both)
+        s1 = np.sqrt(abs(np.linalg.det(a1[i])))
+        if s1 > 40.0 or s1 < 2.0:
+            f = (40.0 if s1 > 40.0 else 2.0) / s1
+            a0[i] *= f
+            a1[i] *= f
         d1[i] = d0[i] + 0.15 * DESC_STD * rng.standard_normal(dim)
     xy0[k:] = rng.uniform([0, 0], [w0 - 1, h0 - 1], (m - k, 2))
     xy1[k:] = rng.uniform([0, 0], [w1 - 1, h1 - 1], (n - k, 2))

@@ -9,9 +9,11 @@ Writes into fixtures/weights/torch_io/:
   * <name>.pth / <name>.ckpt  files written by torch.save (or by a Lightning Trainer), and
   * <name>.json               what the reader must return: every state-dict key with its shape,
                               dtype and values as the hex bit patterns of the f64 widening (exact,
-                              independent of any JSON float parser).
+                              independent of any JSON float parser);
+  * values_p0..5.pkl          plain pickles (no tensors) of one object with every protocol, and
+    values.json               the inert structure the unpickler must build from each.
 
-Everything is seeded; the files are small (a few KB each). Corrupt variants are made by the Rust
+Everything is seeded and reproducible byte for byte; the files are small (a few KB each). Corrupt variants are made by the Rust
 test itself.
 """
 
@@ -20,6 +22,7 @@ import io
 import json
 import os
 import pickle
+import shutil
 import struct
 import sys
 import zipfile
@@ -168,7 +171,10 @@ def byteswapped_copy(src: Path, dst: Path, new_prefix: str):
                 elif rel.startswith("data/"):
                     size = sizes[storage_types[rel[len("data/"):]]]
                     data = b"".join(data[i:i + size][::-1] for i in range(0, len(data), size))
-                out.writestr(new_prefix + "/" + rel, data)
+                # A fixed timestamp keeps the file reproducible.
+                info = zipfile.ZipInfo(new_prefix + "/" + rel, date_time=(2020, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_STORED
+                out.writestr(info, data)
 
 
 def lightning_like_checkpoint():
@@ -256,7 +262,12 @@ def lightning_trainer_checkpoint(path: Path):
     y = torch.randn(16, 1)
     loader = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x, y), batch_size=4)
     model = Tiny(OmegaConf.create({"width": 4, "names": ["a", "b"]}))
-    with tempfile.TemporaryDirectory() as tmp:
+    # A fixed directory (not a random temporary one): its path ends up in the checkpoint's
+    # ModelCheckpoint state, and the fixture should be reproducible byte for byte.
+    tmp = Path(tempfile.gettempdir()) / "openglue_torch_io_trainer"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
         trainer = pl.Trainer(
             max_epochs=1,
             accelerator="cpu",
@@ -269,6 +280,8 @@ def lightning_trainer_checkpoint(path: Path):
         )
         trainer.fit(model, loader)
         trainer.save_checkpoint(path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return model.state_dict()
 
 

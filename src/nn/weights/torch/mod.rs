@@ -113,6 +113,10 @@ pub fn read_torch_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
         }
         let value = p.get(v);
         if !matches!(value, Object::Tensor(_) | Object::Invalid(_)) {
+            // A later non-tensor value replaces an earlier tensor under an equal key.
+            if let Some(key) = p.as_str(k) {
+                out.tensors.remove(key);
+            }
             continue;
         }
         let Some(key) = p.as_str(k) else {
@@ -138,7 +142,10 @@ pub fn is_zip(bytes: &[u8]) -> bool {
     zip::looks_like_zip(bytes)
 }
 
-fn find_data_pkl<'a, 'b>(archive: &'b zip::Archive<'a>, source: &str) -> Result<&'b zip::Entry<'a>> {
+fn find_data_pkl<'a, 'b>(
+    archive: &'b zip::Archive<'a>,
+    source: &str,
+) -> Result<&'b zip::Entry<'a>> {
     let candidates: Vec<&zip::Entry> = archive
         .entries
         .iter()
@@ -170,7 +177,11 @@ fn find_data_pkl<'a, 'b>(archive: &'b zip::Archive<'a>, source: &str) -> Result<
 
 /// The value of the last `key` entry of a dict's entries.
 fn last_value(p: &Pickle, entries: &[(ObjId, ObjId)], key: &str) -> Option<ObjId> {
-    entries.iter().rev().find(|(k, _)| p.as_str(*k) == Some(key)).map(|&(_, v)| v)
+    entries
+        .iter()
+        .rev()
+        .find(|(k, _)| p.as_str(*k) == Some(key))
+        .map(|&(_, v)| v)
 }
 
 struct Materialiser<'p, 'a> {
@@ -197,7 +208,9 @@ impl<'p, 'a> Materialiser<'p, 'a> {
             return Ok(b);
         }
         let Object::Storage(s) = self.p.get(id) else {
-            return Err(self.err(format!("state dict entry '{key}': its storage is not a storage")));
+            return Err(self.err(format!(
+                "state dict entry '{key}': its storage is not a storage"
+            )));
         };
         let skey = self.p.as_str(s.key).unwrap_or("");
         let name = format!("{}data/{skey}", self.prefix);
@@ -238,7 +251,9 @@ impl<'p, 'a> Materialiser<'p, 'a> {
         let mut numel: u64 = 1;
         for &d in &size {
             numel = numel.checked_mul(d).ok_or_else(|| {
-                self.err(format!("{what}: size {size:?} has more elements than fit in 64 bits"))
+                self.err(format!(
+                    "{what}: size {size:?} has more elements than fit in 64 bits"
+                ))
             })?;
         }
         let cost = numel.saturating_add(size.len() as u64 + 1);
@@ -263,7 +278,9 @@ impl<'p, 'a> Materialiser<'p, 'a> {
                 last = (d - 1)
                     .checked_mul(s)
                     .and_then(|x| last.checked_add(x))
-                    .ok_or_else(|| self.err(format!("{what}: strides {stride:?} overflow 64 bits")))?;
+                    .ok_or_else(|| {
+                        self.err(format!("{what}: strides {stride:?} overflow 64 bits"))
+                    })?;
             }
             if last >= capacity {
                 return Err(self.err(format!(
@@ -275,10 +292,17 @@ impl<'p, 'a> Materialiser<'p, 'a> {
             }
         }
         let shape: Vec<usize> = size.iter().map(|&d| d as usize).collect();
-        let values = gather(data, meta.dtype, self.big_endian, meta.offset, &size, &stride, numel as usize);
+        let values = gather(
+            data,
+            meta.dtype,
+            self.big_endian,
+            meta.offset,
+            &size,
+            &stride,
+            numel as usize,
+        );
         Ok(Tensor::new(shape, values))
     }
-
 }
 
 /// Reads `numel` elements of a strided view in row-major order. The caller has checked that
@@ -349,22 +373,46 @@ fn gather(
     }
     match dtype {
         DType::F64 => run::<8>(data, big, offset, size, stride, numel, f64::from_le_bytes),
-        DType::F32 => run::<4>(data, big, offset, size, stride, numel, |b| f32::from_le_bytes(b) as f64),
-        DType::F16 => run::<2>(data, big, offset, size, stride, numel, |b| f16_to_f64(u16::from_le_bytes(b))),
+        DType::F32 => run::<4>(data, big, offset, size, stride, numel, |b| {
+            f32::from_le_bytes(b) as f64
+        }),
+        DType::F16 => run::<2>(data, big, offset, size, stride, numel, |b| {
+            f16_to_f64(u16::from_le_bytes(b))
+        }),
         DType::BF16 => run::<2>(data, big, offset, size, stride, numel, |b| {
             f32::from_bits((u16::from_le_bytes(b) as u32) << 16) as f64
         }),
-        DType::F8E4M3FN => run::<1>(data, big, offset, size, stride, numel, |b| f8e4m3fn_to_f64(b[0])),
-        DType::F8E5M2 => run::<1>(data, big, offset, size, stride, numel, |b| f16_to_f64((b[0] as u16) << 8)),
-        DType::I64 => run::<8>(data, big, offset, size, stride, numel, |b| i64::from_le_bytes(b) as f64),
-        DType::I32 => run::<4>(data, big, offset, size, stride, numel, |b| i32::from_le_bytes(b) as f64),
-        DType::I16 => run::<2>(data, big, offset, size, stride, numel, |b| i16::from_le_bytes(b) as f64),
-        DType::I8 => run::<1>(data, big, offset, size, stride, numel, |b| b[0] as i8 as f64),
-        DType::U64 => run::<8>(data, big, offset, size, stride, numel, |b| u64::from_le_bytes(b) as f64),
-        DType::U32 => run::<4>(data, big, offset, size, stride, numel, |b| u32::from_le_bytes(b) as f64),
-        DType::U16 => run::<2>(data, big, offset, size, stride, numel, |b| u16::from_le_bytes(b) as f64),
+        DType::F8E4M3FN => run::<1>(data, big, offset, size, stride, numel, |b| {
+            f8e4m3fn_to_f64(b[0])
+        }),
+        DType::F8E5M2 => run::<1>(data, big, offset, size, stride, numel, |b| {
+            f16_to_f64((b[0] as u16) << 8)
+        }),
+        DType::I64 => run::<8>(data, big, offset, size, stride, numel, |b| {
+            i64::from_le_bytes(b) as f64
+        }),
+        DType::I32 => run::<4>(data, big, offset, size, stride, numel, |b| {
+            i32::from_le_bytes(b) as f64
+        }),
+        DType::I16 => run::<2>(data, big, offset, size, stride, numel, |b| {
+            i16::from_le_bytes(b) as f64
+        }),
+        DType::I8 => run::<1>(data, big, offset, size, stride, numel, |b| {
+            b[0] as i8 as f64
+        }),
+        DType::U64 => run::<8>(data, big, offset, size, stride, numel, |b| {
+            u64::from_le_bytes(b) as f64
+        }),
+        DType::U32 => run::<4>(data, big, offset, size, stride, numel, |b| {
+            u32::from_le_bytes(b) as f64
+        }),
+        DType::U16 => run::<2>(data, big, offset, size, stride, numel, |b| {
+            u16::from_le_bytes(b) as f64
+        }),
         DType::U8 => run::<1>(data, big, offset, size, stride, numel, |b| b[0] as f64),
-        DType::Bool => run::<1>(data, big, offset, size, stride, numel, |b| (b[0] != 0) as u8 as f64),
+        DType::Bool => run::<1>(data, big, offset, size, stride, numel, |b| {
+            (b[0] != 0) as u8 as f64
+        }),
     }
 }
 

@@ -116,8 +116,8 @@ fn read_directory(bytes: &[u8], source: &str) -> Result<Directory> {
     let size32 = le32(bytes, eocd + 12).unwrap_or(0);
     let offset32 = le32(bytes, eocd + 16).unwrap_or(0);
 
-    let has_locator =
-        eocd >= ZIP64_LOCATOR_LEN && le32(bytes, eocd - ZIP64_LOCATOR_LEN) == Some(ZIP64_LOCATOR_SIG);
+    let has_locator = eocd >= ZIP64_LOCATOR_LEN
+        && le32(bytes, eocd - ZIP64_LOCATOR_LEN) == Some(ZIP64_LOCATOR_SIG);
     if has_locator {
         let loc = eocd - ZIP64_LOCATOR_LEN;
         let rec = le64(bytes, loc + 8).unwrap_or(u64::MAX);
@@ -154,7 +154,11 @@ fn read_directory(bytes: &[u8], source: &str) -> Result<Directory> {
             "end-of-central-directory record at byte offset {eocd} needs zip64 values, but no zip64 locator precedes it"
         )));
     }
-    Ok(Directory { entries: entries16 as u64, size: size32 as u64, offset: offset32 as u64 })
+    Ok(Directory {
+        entries: entries16 as u64,
+        size: size32 as u64,
+        offset: offset32 as u64,
+    })
 }
 
 /// Reads the central directory and resolves every entry to its data. Any entry that is not
@@ -187,9 +191,14 @@ pub fn read_archive<'a>(bytes: &'a [u8], source: &str) -> Result<Archive<'a>> {
         pos = entry.next;
         let name = entry.name.clone();
         if by_name.insert(name.clone(), entries.len()).is_some() {
-            return Err(err(format!("zip entry '{name}' appears twice in the central directory")));
+            return Err(err(format!(
+                "zip entry '{name}' appears twice in the central directory"
+            )));
         }
-        entries.push(Entry { name, data: local_data(bytes, &entry, source)? });
+        entries.push(Entry {
+            name,
+            data: local_data(bytes, &entry, source)?,
+        });
     }
     Ok(Archive { entries, by_name })
 }
@@ -266,14 +275,20 @@ fn read_central_entry(
                 let mut take = |want: &mut bool, slot: &mut u64, what: &str| -> Result<()> {
                     if *want {
                         *slot = le64(body, p).ok_or_else(|| {
-                            err(format!("zip entry '{name}': zip64 extra field too short for the {what}"))
+                            err(format!(
+                                "zip entry '{name}': zip64 extra field too short for the {what}"
+                            ))
                         })?;
                         p += 8;
                         *want = false;
                     }
                     Ok(())
                 };
-                take(&mut want_uncompressed, &mut uncompressed, "uncompressed size")?;
+                take(
+                    &mut want_uncompressed,
+                    &mut uncompressed,
+                    "uncompressed size",
+                )?;
                 take(&mut want_compressed, &mut compressed, "compressed size")?;
                 take(&mut want_offset, &mut local_offset, "local header offset")?;
                 break;
@@ -287,7 +302,9 @@ fn read_central_entry(
         }
     }
     if disk != 0 && disk != 0xFFFF {
-        return Err(err(format!("zip entry '{name}': lies on disk {disk}; multi-disk archives are not supported")));
+        return Err(err(format!(
+            "zip entry '{name}': lies on disk {disk}; multi-disk archives are not supported"
+        )));
     }
     Ok(CentralEntry {
         name,
@@ -305,7 +322,9 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
     let err = |m: String| Error::format(source, m);
     let name = &e.name;
     if e.flags & 0x0001 != 0 {
-        return Err(err(format!("zip entry '{name}' is encrypted, which torch never writes")));
+        return Err(err(format!(
+            "zip entry '{name}' is encrypted, which torch never writes"
+        )));
     }
     if e.method != 0 {
         let what = match e.method {
