@@ -53,10 +53,37 @@ pub trait Real:
 
     /// `x[i] ← exp(x[i] - shift)` for all `i`; returns `Σ x[i]` (summed in a fixed order).
     fn exp_shifted_sum(x: &mut [Self], shift: Self) -> Self;
+
+    /// This thread's reusable scratch buffer (see [`with_scratch`]).
+    fn scratch() -> &'static std::thread::LocalKey<std::cell::RefCell<Vec<Self>>>;
+}
+
+thread_local! {
+    static SCRATCH_F32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static SCRATCH_F64: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a scratch slice of `len` elements owned by this thread and reused across calls, so
+/// that hot loops neither allocate nor clear their work space. The contents on entry are
+/// unspecified (whatever the previous user left); `f` must write before it reads. Nested calls on
+/// one thread get a fresh allocation instead of the shared buffer.
+pub fn with_scratch<T: Real, R>(len: usize, f: impl FnOnce(&mut [T]) -> R) -> R {
+    T::scratch().with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, T::zero());
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![T::zero(); len]),
+    })
 }
 
 impl Real for f32 {
     const NAME: &'static str = "f32";
+    fn scratch() -> &'static std::thread::LocalKey<std::cell::RefCell<Vec<f32>>> {
+        &SCRATCH_F32
+    }
     #[inline]
     fn of(v: f64) -> Self {
         v as f32
@@ -100,6 +127,9 @@ impl Real for f32 {
 
 impl Real for f64 {
     const NAME: &'static str = "f64";
+    fn scratch() -> &'static std::thread::LocalKey<std::cell::RefCell<Vec<f64>>> {
+        &SCRATCH_F64
+    }
     #[inline]
     fn of(v: f64) -> Self {
         v
@@ -181,7 +211,7 @@ fn dispatch_f32<R>(
         if std::arch::is_x86_feature_detected!("avx512f") {
             return avx512();
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             return avx2();
         }
     }
@@ -192,6 +222,23 @@ fn dispatch_f32<R>(
 /// `exp(x)` in f32 for all finite and infinite `x`, vectorisable; NaN maps to NaN.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
+    exp_f32_impl::<false>(x)
+}
+
+/// `a·b + c`, fused (one rounding) when `FUSED`.
+#[inline(always)]
+fn madd<const FUSED: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FUSED {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// The exponential with plain (`FUSED = false`) or fused multiply-adds; the fused form is used
+/// only in code compiled with the `fma` target feature, where `mul_add` is one instruction.
+#[inline(always)]
+fn exp_f32_impl<const FUSED: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // ln 2 split so that n·LN2_HI is exact for |n| < 2^9.
     const LN2_HI: f32 = 0.693_359_4;
@@ -199,16 +246,16 @@ pub fn exp_f32(x: f32) -> f32 {
     // Adding 1.5·2^23 rounds to the nearest integer (ties to even) in the low mantissa bits.
     const ROUND: f32 = 12_582_912.0;
     let xc = x.clamp(-88.0, 88.8);
-    let t = xc * LOG2E + ROUND;
+    let t = madd::<FUSED>(xc, LOG2E, ROUND);
     let n = t - ROUND;
-    let r = xc - n * LN2_HI - n * LN2_LO;
+    let r = madd::<FUSED>(-n, LN2_LO, madd::<FUSED>(-n, LN2_HI, xc));
     let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
-    let y = p * r * r + r + 1.0;
+    p = madd::<FUSED>(p, r, 1.398_199_9e-3);
+    p = madd::<FUSED>(p, r, 8.333_452e-3);
+    p = madd::<FUSED>(p, r, 4.166_579_6e-2);
+    p = madd::<FUSED>(p, r, 1.666_666_5e-1);
+    p = madd::<FUSED>(p, r, 5.000_000_1e-1);
+    let y = madd::<FUSED>(p * r, r, r) + 1.0;
     // 2^n as two factors, so that n = 128 (x close to the overflow threshold) stays finite.
     let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
     let n1 = ni >> 1;
@@ -251,17 +298,22 @@ fn max_generic(x: &[f32]) -> f32 {
 
 #[inline(always)]
 fn exp_sum_generic(x: &mut [f32], shift: f32) -> f32 {
+    exp_sum_impl::<false>(x, shift)
+}
+
+#[inline(always)]
+fn exp_sum_impl<const FUSED: bool>(x: &mut [f32], shift: f32) -> f32 {
     let mut acc = [0.0f32; LANES];
     let mut chunks = x.chunks_exact_mut(LANES);
     for ch in &mut chunks {
         for l in 0..LANES {
-            let e = exp_f32(ch[l] - shift);
+            let e = exp_f32_impl::<FUSED>(ch[l] - shift);
             ch[l] = e;
             acc[l] += e;
         }
     }
     for (l, v) in chunks.into_remainder().iter_mut().enumerate() {
-        let e = exp_f32(*v - shift);
+        let e = exp_f32_impl::<FUSED>(*v - shift);
         *v = e;
         acc[l] += e;
     }
@@ -279,14 +331,14 @@ unsafe fn max_avx512(x: &[f32]) -> f32 {
     max_generic(x)
 }
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn exp_sum_avx2(x: &mut [f32], shift: f32) -> f32 {
-    exp_sum_generic(x, shift)
+    exp_sum_impl::<true>(x, shift)
 }
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn exp_sum_avx512(x: &mut [f32], shift: f32) -> f32 {
-    exp_sum_generic(x, shift)
+    exp_sum_impl::<true>(x, shift)
 }
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn max_avx2(x: &[f32]) -> f32 {
@@ -315,9 +367,10 @@ mod tests {
         let mut x = -88.0f32;
         while x < 88.7 {
             let want = x.exp();
-            let got = exp_f32(x);
-            let ulp = (want.to_bits() as i64 - got.to_bits() as i64).unsigned_abs() as u32;
-            worst = worst.max(ulp);
+            for got in [exp_f32(x), exp_f32_impl::<true>(x)] {
+                let ulp = (want.to_bits() as i64 - got.to_bits() as i64).unsigned_abs() as u32;
+                worst = worst.max(ulp);
+            }
             x += 0.000_37;
         }
         assert!(worst <= 3, "worst error {worst} ulp");
@@ -339,7 +392,16 @@ mod tests {
         let v: Vec<f32> = (0..1003).map(|i| ((i * 37 % 101) as f32) * -0.37).collect();
         let mut a = v.clone();
         let mut b = v.clone();
-        let sa = exp_sum_generic(&mut a, 1.5);
+        let fused = cfg!(target_arch = "x86_64") && {
+            #[cfg(target_arch = "x86_64")]
+            let f = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+            #[cfg(not(target_arch = "x86_64"))]
+            let f = false;
+            f
+        };
+        // The portable fused form (software fma where there is no instruction) is bit-identical to
+        // the vectorised fused form.
+        let sa = if fused { exp_sum_impl::<true>(&mut a, 1.5) } else { exp_sum_impl::<false>(&mut a, 1.5) };
         let sb = <f32 as Real>::exp_shifted_sum(&mut b, 1.5);
         assert_eq!(sa.to_bits(), sb.to_bits());
         assert_eq!(a, b);

@@ -26,7 +26,7 @@ use ndarray::{s, Array2, ArrayView2};
 
 use crate::error::{Error, Result};
 use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::Real;
+use crate::real::{with_scratch, Real};
 
 /// Queries per work unit of softmax attention. Fixed, so that results do not depend on threads.
 pub const QUERY_TILE: usize = 128;
@@ -207,64 +207,77 @@ fn softmax_attention<T: Real>(q: &Array2<T>, k: &Array2<T>, v: &Array2<T>, heads
     let dh = d / heads;
     let tiles = n.div_ceil(QUERY_TILE);
     let scale = T::of((dh as f64).powf(-0.5));
-    let (qp, kp, vp) = (q.as_ptr() as usize, k.as_ptr() as usize, v.as_ptr() as usize);
+    // Values as (M, dh) per head, so that the product with the scores reads both operands
+    // row-contiguously: v_t[h][j][c] = v[h·dh + c][j].
+    let mut v_t = vec![T::zero(); d * m];
+    for h in 0..heads {
+        for c in 0..dh {
+            let row = v.row(h * dh + c);
+            for (j, &x) in row.iter().enumerate() {
+                v_t[(h * m + j) * dh + c] = x;
+            }
+        }
+    }
+    let (qp, kp, vp) = (q.as_ptr() as usize, k.as_ptr() as usize, v_t.as_ptr() as usize);
     let op = SharedMut(out.as_mut_ptr());
     for_each_unit(heads * tiles, |unit| {
         let h = unit / tiles;
         let t0 = (unit % tiles) * QUERY_TILE;
         let t = QUERY_TILE.min(n - t0);
         let (qp, kp, vp) = (qp as *const T, kp as *const T, vp as *const T);
-        let mut scores = vec![T::zero(); t * m];
-        let mut sums = vec![T::zero(); t];
-        // SAFETY: the pointers address head h's rows of q, k, v and the unit's (dh × t) block of
-        // `out`, which no other unit writes (units differ in head or query tile).
-        unsafe {
-            // scores (t × M) = scale · q_h[:, t0..t0+t]ᵀ · k_h
-            T::gemm(
-                t,
-                dh,
-                m,
-                scale,
-                qp.add(h * dh * n + t0),
-                1,
-                n as isize,
-                kp.add(h * dh * m),
-                m as isize,
-                1,
-                T::zero(),
-                scores.as_mut_ptr(),
-                m as isize,
-                1,
-            );
-            for (i, row) in scores.chunks_exact_mut(m).enumerate() {
-                let mx = T::max_of(row);
-                sums[i] = T::exp_shifted_sum(row, mx);
-            }
-            // out_h[:, t0..t0+t] (dh × t) = v_h (dh × M) · scoresᵀ (M × t)
-            let ob = op.at(h * dh * n + t0);
-            T::gemm(
-                dh,
-                m,
-                t,
-                T::one(),
-                vp.add(h * dh * m),
-                m as isize,
-                1,
-                scores.as_ptr(),
-                1,
-                m as isize,
-                T::zero(),
-                ob,
-                n as isize,
-                1,
-            );
-            for c in 0..dh {
-                let row = ob.add(c * n);
-                for (i, &s) in sums.iter().enumerate() {
-                    *row.add(i) = *row.add(i) / s;
+        with_scratch::<T, _>(t * m + t, |buf| {
+            let (scores, sums) = buf.split_at_mut(t * m);
+            // SAFETY: the pointers address head h's rows of q and k, head h's block of v_t, and
+            // the unit's (dh × t) block of `out`, which no other unit writes (units differ in head
+            // or query tile).
+            unsafe {
+                // scores (t × M) = scale · q_h[:, t0..t0+t]ᵀ · k_h
+                T::gemm(
+                    t,
+                    dh,
+                    m,
+                    scale,
+                    qp.add(h * dh * n + t0),
+                    1,
+                    n as isize,
+                    kp.add(h * dh * m),
+                    m as isize,
+                    1,
+                    T::zero(),
+                    scores.as_mut_ptr(),
+                    m as isize,
+                    1,
+                );
+                for (i, row) in scores.chunks_exact_mut(m).enumerate() {
+                    let mx = T::max_of(row);
+                    sums[i] = T::exp_shifted_sum(row, mx);
+                }
+                // out_h[:, t0..t0+t]ᵀ (t × dh) = scores (t × M) · v_t[h] (M × dh)
+                let ob = op.at(h * dh * n + t0);
+                T::gemm(
+                    t,
+                    m,
+                    dh,
+                    T::one(),
+                    scores.as_ptr(),
+                    m as isize,
+                    1,
+                    vp.add(h * m * dh),
+                    dh as isize,
+                    1,
+                    T::zero(),
+                    ob,
+                    1,
+                    n as isize,
+                );
+                for c in 0..dh {
+                    let row = ob.add(c * n);
+                    for (i, &s) in sums.iter().enumerate() {
+                        *row.add(i) = *row.add(i) / s;
+                    }
                 }
             }
-        }
+        })
     });
 }
 
