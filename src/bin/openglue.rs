@@ -217,12 +217,16 @@ fn run_match<T: Real>(
     f1: &Features,
 ) -> Result<(), Error> {
     let model = OpenGlue::<T>::from_bytes(weights, wsrc, hints)?;
-    let out = model.match_features(f0, f1).map_err(|e| match e {
-        Error::Mismatch { what, message } => {
-            Error::Mismatch { what: format!("{what} ({} vs {})", a.features0.display(), a.features1.display()), message }
+    let d = model.config.descriptor_dim;
+    for (path, f) in [(&a.features0, f0), (&a.features1, f1)] {
+        if f.descriptor_dim != d && !f.is_empty() {
+            return Err(Error::mismatch(
+                path.display().to_string(),
+                format!("descriptors have width {}, but the model {wsrc} expects D = {d}", f.descriptor_dim),
+            ));
         }
-        e => e,
-    })?;
+    }
+    let out = model.match_features(f0, f1)?;
     if let Some(path) = &a.dump_scores {
         let (r, c) = out.log_assignment.dim();
         let values = out.log_assignment.iter().map(|v| v.to_f32().unwrap_or(f32::NAN));
@@ -239,7 +243,8 @@ fn run_match<T: Real>(
         precision: T::NAME,
         config: &model.config,
     };
-    let text = serde_json::to_string_pretty(&json).expect("matches serialise");
+    let mut text = serde_json::to_string(&json).expect("matches serialise");
+    text.push('\n');
     write_atomic(&a.output, text.as_bytes())
 }
 
@@ -253,7 +258,9 @@ fn convert(a: ConvertArgs) -> Result<(), Error> {
     let bytes = save_safetensors(&w.state_dict, &config)?;
     write_atomic(&a.output, &bytes)?;
     eprintln!(
-        "wrote {} ({} tensors; D={}, {} stages, {} heads, {} attention, side info {}, residual {}, use_offset {})",
+        "wrote {} ({} tensors; D={}, stages={}, heads={}, attention={}, side info={}, residual={}, use_offset={}); \
+         heads (without FAVOR), softmax vs linear attention and use_offset cannot be read from the tensors: \
+         pass --heads/--attention/--use-offset if the model was trained otherwise",
         a.output.display(),
         w.state_dict.tensors.len(),
         config.descriptor_dim,
