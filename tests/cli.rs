@@ -40,25 +40,30 @@ fn json_matches(path: &Path) -> (Vec<i64>, serde_json::Value) {
     (m, j)
 }
 
+/// `openglue match-features` on a fixture case's features with `weights`, extra flags and output.
+fn match_case(case: &Path, weights: &Path, extra: &[&str], output: &Path) -> Output {
+    run(bin()
+        .arg("match-features")
+        .arg("--weights")
+        .arg(weights)
+        .arg("--features0")
+        .arg(case.join("features0.safetensors"))
+        .arg("--features1")
+        .arg(case.join("features1.safetensors"))
+        .args(extra)
+        .arg("--output")
+        .arg(output))
+}
+
 #[test]
 fn match_features_reproduces_the_pytorch_fixture() {
     let case = fixtures().join("matcher/paper_d128_h4_scale_rotation");
     let dir = tmpdir("match");
     let out_json = dir.join("m.json");
     let scores = dir.join("s.safetensors");
-    let o = run(bin()
-        .arg("match-features")
-        .arg("--weights")
-        .arg(case.join("model.safetensors"))
-        .arg("--features0")
-        .arg(case.join("features0.safetensors"))
-        .arg("--features1")
-        .arg(case.join("features1.safetensors"))
-        .args(["--attention", "softmax", "--heads", "4", "--match-threshold", "0.2"])
-        .arg("--dump-scores")
-        .arg(&scores)
-        .arg("--output")
-        .arg(&out_json));
+    let scores_arg = scores.to_str().unwrap();
+    let flags = ["--attention", "softmax", "--heads", "4", "--match-threshold", "0.2", "--dump-scores", scores_arg];
+    let o = match_case(&case, &case.join("model.safetensors"), &flags, &out_json);
     assert!(o.status.success());
     let (m, j) = json_matches(&out_json);
     assert_eq!(m, expected_matches(&case));
@@ -75,16 +80,7 @@ fn match_features_reproduces_the_pytorch_fixture() {
 
     // f64 arithmetic gives the same matches.
     let out64 = dir.join("m64.json");
-    let o = run(bin()
-        .arg("match-features")
-        .arg("--weights")
-        .arg(case.join("model.safetensors"))
-        .arg("--features0")
-        .arg(case.join("features0.safetensors"))
-        .arg("--features1")
-        .arg(case.join("features1.safetensors"))
-        .args(["--precision", "f64", "--output"])
-        .arg(&out64));
+    let o = match_case(&case, &case.join("model.safetensors"), &["--precision", "f64"], &out64);
     assert!(o.status.success());
     assert_eq!(json_matches(&out64).0, expected_matches(&case));
 }
@@ -109,18 +105,8 @@ fn converted_checkpoint_needs_no_flags() {
     let case = fixtures().join("weights/lightning_case");
     for weights in [converted.clone(), fixtures().join("weights/lightning.ckpt")] {
         let out = dir.join("m.json");
-        let mut cmd = bin();
-        cmd.arg("match-features").arg("--weights").arg(&weights);
-        if weights.extension().unwrap() == "ckpt" {
-            cmd.args(["--heads", "2"]);
-        }
-        let o = run(cmd
-            .arg("--features0")
-            .arg(case.join("features0.safetensors"))
-            .arg("--features1")
-            .arg(case.join("features1.safetensors"))
-            .arg("--output")
-            .arg(&out));
+        let flags: &[&str] = if weights.extension().unwrap() == "ckpt" { &["--heads", "2"] } else { &[] };
+        let o = match_case(&case, &weights, flags, &out);
         assert!(o.status.success(), "{}", weights.display());
         assert_eq!(json_matches(&out).0, expected_matches(&case), "{}", weights.display());
     }
@@ -131,17 +117,7 @@ fn favor_heads_are_inferred_from_the_projection_matrix() {
     let case = fixtures().join("matcher/favor_relu_h4_perhead_scale_rotation");
     let dir = tmpdir("favor");
     let out = dir.join("m.json");
-    let o = run(bin()
-        .arg("match-features")
-        .arg("--weights")
-        .arg(case.join("model.safetensors"))
-        .arg("--features0")
-        .arg(case.join("features0.safetensors"))
-        .arg("--features1")
-        .arg(case.join("features1.safetensors"))
-        .arg("--use-offset")
-        .arg("--output")
-        .arg(&out));
+    let o = match_case(&case, &case.join("model.safetensors"), &["--use-offset"], &out);
     assert!(o.status.success());
     let (m, j) = json_matches(&out);
     assert_eq!(j["config"]["num_heads"], 4);

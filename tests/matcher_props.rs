@@ -1,8 +1,9 @@
 //! Property tests of the matcher: Sinkhorn marginals, permutation equivariance, finiteness on
 //! extreme inputs, and match-extraction invariants.
 
+mod common;
+
 use ndarray::Array2;
-use openglue::features::laf::laf_from_center_scale_ori;
 use openglue::features::{Features, SideInfoMethod};
 use openglue::nn::matches::extract_matches;
 use openglue::nn::sinkhorn::log_optimal_transport;
@@ -27,24 +28,7 @@ fn small_config(attention: AttentionKind, heads: usize, side: SideInfoMethod, re
     }
 }
 
-fn features(n: usize, d: usize, seed: u64, magnitude: f64) -> Features {
-    let mut rng = SplitMix64(seed);
-    let (w, h) = (640u32, 480u32);
-    let keypoints: Vec<[f32; 2]> =
-        (0..n).map(|_| [rng.range(0.0, 639.0) as f32, rng.range(0.0, 479.0) as f32]).collect();
-    let lafs = keypoints
-        .iter()
-        .map(|&c| laf_from_center_scale_ori(c, rng.range(1.0, 50.0) as f32, rng.range(-3.14, 3.14) as f32))
-        .collect();
-    Features {
-        responses: (0..n).map(|_| (rng.range(0.0, 1.0) * magnitude) as f32).collect(),
-        descriptors: (0..n * d).map(|_| (rng.normal() * magnitude) as f32).collect(),
-        descriptor_dim: d,
-        image_size: [w, h],
-        keypoints,
-        lafs,
-    }
-}
+use common::random_features as features;
 
 fn permute(f: &Features, perm: &[usize]) -> Features {
     let d = f.descriptor_dim;

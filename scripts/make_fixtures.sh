@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Regenerates every committed fixture with one command (never run by CI; CI has no Python).
+#
+#   scripts/make_fixtures.sh [PYTHON]
+#
+# PYTHON defaults to /tmp/refenv/bin/python, a venv made from scripts/requirements.txt:
+#   python3 -m venv /tmp/refenv && /tmp/refenv/bin/pip install -r scripts/requirements.txt
+# Set OPENGLUE_SRC to an extracted ucuapps/OpenGlue checkout to cross-check the PyTorch reference
+# against the upstream modules while the fixtures are written (recommended).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${1:-/tmp/refenv/bin/python}
+cross=()
+if [ -n "${OPENGLUE_SRC:-}" ]; then
+  cross=(--openglue-src "$OPENGLUE_SRC")
+fi
+"$PY" scripts/make_torch_io_fixtures.py
+"$PY" scripts/make_matcher_fixtures.py "${cross[@]}"
+du -sh fixtures

@@ -1,0 +1,26 @@
+//! Shared helpers of the integration tests.
+
+use openglue::features::laf::laf_from_center_scale_ori;
+use openglue::features::Features;
+use openglue::nn::weights::random::SplitMix64;
+
+/// `n` random keypoints in a 960×720 image with random LAFs (scale 2–30 px, any orientation),
+/// responses in [0, magnitude) and Gaussian descriptors of standard deviation `magnitude`.
+#[allow(dead_code)]
+pub fn random_features(n: usize, d: usize, seed: u64, magnitude: f64) -> Features {
+    let mut rng = SplitMix64(seed);
+    let keypoints: Vec<[f32; 2]> =
+        (0..n).map(|_| [rng.range(0.0, 959.0) as f32, rng.range(0.0, 719.0) as f32]).collect();
+    let lafs = keypoints
+        .iter()
+        .map(|&c| laf_from_center_scale_ori(c, rng.range(2.0, 30.0) as f32, rng.range(-3.14, 3.14) as f32))
+        .collect();
+    Features {
+        responses: (0..n).map(|_| (rng.range(0.0, 1.0) * magnitude) as f32).collect(),
+        descriptors: (0..n * d).map(|_| (rng.normal() * magnitude) as f32).collect(),
+        descriptor_dim: d,
+        image_size: [960, 720],
+        keypoints,
+        lafs,
+    }
+}
