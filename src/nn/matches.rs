@@ -47,11 +47,11 @@ pub fn extract_matches<T: Real>(log_assignment: ArrayView2<'_, T>, threshold: f6
     for i in 0..m {
         for j in 0..n {
             let x = inner[(i, j)];
-            if x > max0[i] || (j == 0 && !(x <= max0[i])) {
+            if j == 0 || x > max0[i] {
                 max0[i] = x;
                 idx0[i] = j;
             }
-            if x > max1[j] || (i == 0 && !(x <= max1[j])) {
+            if i == 0 || x > max1[j] {
                 max1[j] = x;
                 idx1[j] = i;
             }

@@ -13,7 +13,7 @@ pub fn random_features(n: usize, d: usize, seed: u64, magnitude: f64) -> Feature
         (0..n).map(|_| [rng.range(0.0, 959.0) as f32, rng.range(0.0, 719.0) as f32]).collect();
     let lafs = keypoints
         .iter()
-        .map(|&c| laf_from_center_scale_ori(c, rng.range(2.0, 30.0) as f32, rng.range(-3.14, 3.14) as f32))
+        .map(|&c| laf_from_center_scale_ori(c, rng.range(2.0, 30.0) as f32, rng.range(-std::f64::consts::PI, std::f64::consts::PI) as f32))
         .collect();
     Features {
         responses: (0..n).map(|_| (rng.range(0.0, 1.0) * magnitude) as f32).collect(),
