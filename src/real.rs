@@ -54,8 +54,68 @@ pub trait Real:
     /// `x[i] ← exp(x[i] - shift)` for all `i`; returns `Σ x[i]` (summed in a fixed order).
     fn exp_shifted_sum(x: &mut [Self], shift: Self) -> Self;
 
+    /// `logsumexp_j(z[j] + v[j])` with PyTorch's treatment of the maximum (an infinite maximum is
+    /// replaced by 0 before it is subtracted), `buf` being `z.len()` elements of work space.
+    ///
+    /// The default is the reference sequence: `t = z + v` into `buf`, [`Real::max_of`],
+    /// [`Real::exp_shifted_sum`], `ln(sum) + max`. Overrides must give bit-identical results.
+    fn logsumexp_plus(z: &[Self], v: &[Self], buf: &mut [Self]) -> Self {
+        for ((b, &x), &y) in buf.iter_mut().zip(z).zip(v) {
+            *b = x + y;
+        }
+        let mx = finite_or_zero(Self::max_of(buf));
+        Self::exp_shifted_sum(buf, mx).ln() + mx
+    }
+
+    /// Column-wise `out[j] = logsumexp_i(z[i][c0 + j] + u[i])` for `j < out.len()`, PyTorch's
+    /// maximum as in [`Real::logsumexp_plus`]; `z` is row-major with `cols` columns and `u.len()`
+    /// rows.
+    ///
+    /// The default is the reference sequence: per column the maximum of `z + u` over the rows, then
+    /// the sum over the rows, in row order, of `exp((z + u) − max)`, then `ln(sum) + max`.
+    /// Overrides must give bit-identical results.
+    fn logsumexp_cols_plus(z: &[Self], cols: usize, c0: usize, u: &[Self], out: &mut [Self]) {
+        let w = out.len();
+        let mut mx = vec![Self::neg_infinity(); w];
+        for (i, &ui) in u.iter().enumerate() {
+            let zrow = &z[i * cols + c0..i * cols + c0 + w];
+            for j in 0..w {
+                let t = zrow[j] + ui;
+                if t > mx[j] {
+                    mx[j] = t;
+                }
+            }
+        }
+        mx.iter_mut().for_each(|x| *x = finite_or_zero(*x));
+        let mut sum = vec![Self::zero(); w];
+        let mut buf = vec![Self::zero(); w];
+        for (i, &ui) in u.iter().enumerate() {
+            let zrow = &z[i * cols + c0..i * cols + c0 + w];
+            for j in 0..w {
+                buf[j] = (zrow[j] + ui) - mx[j];
+            }
+            Self::exp_shifted_sum(&mut buf, Self::zero());
+            for j in 0..w {
+                sum[j] += buf[j];
+            }
+        }
+        for j in 0..w {
+            out[j] = sum[j].ln() + mx[j];
+        }
+    }
+
     /// This thread's reusable scratch buffer (see [`with_scratch`]).
     fn scratch() -> &'static std::thread::LocalKey<std::cell::RefCell<Vec<Self>>>;
+}
+
+/// PyTorch's treatment of the maximum in `logsumexp`: an infinite maximum is replaced by 0.
+#[inline]
+pub fn finite_or_zero<T: Float>(mx: T) -> T {
+    if mx.is_infinite() {
+        T::zero()
+    } else {
+        mx
+    }
 }
 
 thread_local! {
@@ -121,6 +181,25 @@ impl Real for f32 {
             || exp_sum_generic(unsafe { std::slice::from_raw_parts_mut(p, len) }, shift),
             || unsafe { exp_sum_avx2(std::slice::from_raw_parts_mut(p, len), shift) },
             || unsafe { exp_sum_avx512(std::slice::from_raw_parts_mut(p, len), shift) },
+        )
+    }
+    fn logsumexp_plus(z: &[f32], v: &[f32], _buf: &mut [f32]) -> f32 {
+        assert_eq!(z.len(), v.len());
+        dispatch_f32(
+            || lse_plus_impl::<false>(z, v),
+            || unsafe { lse_plus_avx2(z, v) },
+            || unsafe { lse_plus_avx512(z, v) },
+        )
+    }
+    fn logsumexp_cols_plus(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+        assert!(c0 + out.len() <= cols && z.len() >= u.len() * cols);
+        let p = out.as_mut_ptr();
+        let len = out.len();
+        // SAFETY: the three closures are alternatives; exactly one runs and it is the only user of out.
+        dispatch_f32(
+            || lse_cols_impl::<false>(z, cols, c0, u, unsafe { std::slice::from_raw_parts_mut(p, len) }),
+            || unsafe { lse_cols_avx2(z, cols, c0, u, std::slice::from_raw_parts_mut(p, len)) },
+            || unsafe { lse_cols_avx512(z, cols, c0, u, std::slice::from_raw_parts_mut(p, len)) },
         )
     }
 }
@@ -320,6 +399,153 @@ fn exp_sum_impl<const FUSED: bool>(x: &mut [f32], shift: f32) -> f32 {
     reduce_lanes(&acc)
 }
 
+/// [`Real::logsumexp_plus`] for f32 without the buffer: the same maximum (16 lanes, then in lane
+/// order), the same exponentials and the same 16-lane sums as `max_generic` and `exp_sum_impl` on
+/// `z + v`, so bit-identical to the reference; the row is read twice from L1 instead of being
+/// written out and read twice.
+#[inline(always)]
+fn lse_plus_impl<const FUSED: bool>(z: &[f32], v: &[f32]) -> f32 {
+    let n = z.len().min(v.len());
+    let (z, v) = (&z[..n], &v[..n]);
+    let full = n / LANES * LANES;
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    for k in (0..full).step_by(LANES) {
+        let a: &[f32; LANES] = z[k..k + LANES].try_into().unwrap();
+        let b: &[f32; LANES] = v[k..k + LANES].try_into().unwrap();
+        for l in 0..LANES {
+            let t = a[l] + b[l];
+            acc[l] = if t > acc[l] { t } else { acc[l] };
+        }
+    }
+    for (l, k) in (full..n).enumerate() {
+        let t = z[k] + v[k];
+        acc[l] = if t > acc[l] { t } else { acc[l] };
+    }
+    let mut mx = f32::NEG_INFINITY;
+    for x in acc {
+        if x > mx {
+            mx = x;
+        }
+    }
+    let mx = finite_or_zero(mx);
+    let mut acc = [0.0f32; LANES];
+    for k in (0..full).step_by(LANES) {
+        let a: &[f32; LANES] = z[k..k + LANES].try_into().unwrap();
+        let b: &[f32; LANES] = v[k..k + LANES].try_into().unwrap();
+        for l in 0..LANES {
+            acc[l] += exp_f32_impl::<FUSED>((a[l] + b[l]) - mx);
+        }
+    }
+    for (l, k) in (full..n).enumerate() {
+        acc[l] += exp_f32_impl::<FUSED>((z[k] + v[k]) - mx);
+    }
+    reduce_lanes(&acc).ln() + mx
+}
+
+/// Columns per call of [`lse_cols_impl`]'s register-blocked loop.
+const COL_BLOCK: usize = 64;
+
+/// [`Real::logsumexp_cols_plus`] for f32: the reference operations column by column (so
+/// bit-identical), vectorised across the columns. Rows are the outer loop so that each row's
+/// `COL_BLOCK` columns are read as one contiguous run (prefetch-friendly), with one independent
+/// maximum/sum chain per 16 columns.
+#[inline(always)]
+fn lse_cols_impl<const FUSED: bool>(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+    for (b, out) in out.chunks_mut(COL_BLOCK).enumerate() {
+        let c = c0 + b * COL_BLOCK;
+        if out.len() == COL_BLOCK {
+            // A compile-time width, so that the maxima and sums stay in registers.
+            lse_cols_block::<FUSED, COL_BLOCK>(z, cols, c, u, out);
+        } else {
+            lse_cols_block::<FUSED, 0>(z, cols, c, u, out);
+        }
+    }
+}
+
+/// One block of at most [`COL_BLOCK`] columns of [`lse_cols_impl`]; `W` is the width when known at
+/// compile time, 0 otherwise.
+#[inline(always)]
+fn lse_cols_block<const FUSED: bool, const W: usize>(z: &[f32], cols: usize, c: usize, u: &[f32], out: &mut [f32]) {
+    {
+        let w = if W > 0 { W } else { out.len() };
+        let full = w / LANES * LANES;
+        let mut mx = [f32::NEG_INFINITY; COL_BLOCK];
+        for (i, &ui) in u.iter().enumerate() {
+            let zr = &z[i * cols + c..][..w];
+            for k in (0..full).step_by(LANES) {
+                let a: &[f32; LANES] = zr[k..k + LANES].try_into().unwrap();
+                let m: &mut [f32; LANES] = (&mut mx[k..k + LANES]).try_into().unwrap();
+                for l in 0..LANES {
+                    let t = a[l] + ui;
+                    m[l] = if t > m[l] { t } else { m[l] };
+                }
+            }
+            for k in full..w {
+                let t = zr[k] + ui;
+                mx[k] = if t > mx[k] { t } else { mx[k] };
+            }
+        }
+        for x in mx.iter_mut() {
+            *x = finite_or_zero(*x);
+        }
+        let mut sum = [0.0f32; COL_BLOCK];
+        for (i, &ui) in u.iter().enumerate() {
+            let zr = &z[i * cols + c..][..w];
+            for k in (0..full).step_by(LANES) {
+                let a: &[f32; LANES] = zr[k..k + LANES].try_into().unwrap();
+                let m: &[f32; LANES] = mx[k..k + LANES].try_into().unwrap();
+                let s: &mut [f32; LANES] = (&mut sum[k..k + LANES]).try_into().unwrap();
+                for l in 0..LANES {
+                    s[l] += exp_f32_impl::<FUSED>((a[l] + ui) - m[l]);
+                }
+            }
+            for k in full..w {
+                sum[k] += exp_f32_impl::<FUSED>((zr[k] + ui) - mx[k]);
+            }
+        }
+        for k in 0..w {
+            out[k] = sum[k].ln() + mx[k];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn lse_plus_avx2(z: &[f32], v: &[f32]) -> f32 {
+    lse_plus_impl::<true>(z, v)
+}
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn lse_plus_avx512(z: &[f32], v: &[f32]) -> f32 {
+    lse_plus_impl::<true>(z, v)
+}
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn lse_cols_avx2(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+    lse_cols_impl::<true>(z, cols, c0, u, out)
+}
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn lse_cols_avx512(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+    lse_cols_impl::<true>(z, cols, c0, u, out)
+}
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn lse_plus_avx2(z: &[f32], v: &[f32]) -> f32 {
+    lse_plus_impl::<false>(z, v)
+}
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn lse_plus_avx512(z: &[f32], v: &[f32]) -> f32 {
+    lse_plus_impl::<false>(z, v)
+}
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn lse_cols_avx2(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+    lse_cols_impl::<false>(z, cols, c0, u, out)
+}
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn lse_cols_avx512(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+    lse_cols_impl::<false>(z, cols, c0, u, out)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn max_avx2(x: &[f32]) -> f32 {
@@ -406,5 +632,85 @@ mod tests {
         assert_eq!(sa.to_bits(), sb.to_bits());
         assert_eq!(a, b);
         assert_eq!(max_generic(&v), <f32 as Real>::max_of(&v));
+    }
+}
+
+#[cfg(test)]
+mod sinkhorn_primitive_tests {
+    use super::*;
+
+    fn data(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..len)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0
+            })
+            .collect()
+    }
+
+    /// The f32 overrides are bit-identical to the trait's reference sequences.
+    #[test]
+    fn logsumexp_overrides_match_the_reference_bitwise() {
+        struct Ref;
+        impl Ref {
+            fn rows(z: &[f32], v: &[f32]) -> f32 {
+                let mut buf: Vec<f32> = z.iter().zip(v).map(|(a, b)| a + b).collect();
+                let mx = finite_or_zero(<f32 as Real>::max_of(&buf));
+                <f32 as Real>::exp_shifted_sum(&mut buf, mx).ln() + mx
+            }
+            fn cols(z: &[f32], cols: usize, c0: usize, u: &[f32], out: &mut [f32]) {
+                let w = out.len();
+                let mut mx = vec![f32::NEG_INFINITY; w];
+                for (i, &ui) in u.iter().enumerate() {
+                    for j in 0..w {
+                        let t = z[i * cols + c0 + j] + ui;
+                        if t > mx[j] {
+                            mx[j] = t;
+                        }
+                    }
+                }
+                mx.iter_mut().for_each(|x| *x = finite_or_zero(*x));
+                let mut sum = vec![0.0f32; w];
+                let mut buf = vec![0.0f32; w];
+                for (i, &ui) in u.iter().enumerate() {
+                    for j in 0..w {
+                        buf[j] = (z[i * cols + c0 + j] + ui) - mx[j];
+                    }
+                    <f32 as Real>::exp_shifted_sum(&mut buf, 0.0);
+                    for j in 0..w {
+                        sum[j] += buf[j];
+                    }
+                }
+                for j in 0..w {
+                    out[j] = sum[j].ln() + mx[j];
+                }
+            }
+        }
+        let (rows, cols) = (45, 150);
+        let mut z = data(rows * cols, 5);
+        z[3] = f32::NEG_INFINITY;
+        for i in 0..rows {
+            z[i * cols + 7] = f32::NEG_INFINITY;
+        }
+        let u = data(rows, 6);
+        let v = data(cols, 7);
+        let mut buf = vec![0.0f32; cols];
+        for i in 0..rows {
+            for len in [cols, 37, 16, 3, 0] {
+                let (zr, vr) = (&z[i * cols..][..len], &v[..len]);
+                let got = <f32 as Real>::logsumexp_plus(zr, vr, &mut buf[..len]);
+                assert_eq!(got.to_bits(), Ref::rows(zr, vr).to_bits(), "row {i} len {len}");
+            }
+        }
+        for (c0, w) in [(0, 64), (0, 150), (5, 100), (7, 1), (130, 20), (64, 86)] {
+            let mut got = vec![0.0f32; w];
+            let mut want = vec![0.0f32; w];
+            <f32 as Real>::logsumexp_cols_plus(&z, cols, c0, &u, &mut got);
+            Ref::cols(&z, cols, c0, &u, &mut want);
+            let (g, e): (Vec<u32>, Vec<u32>) =
+                (got.iter().map(|x| x.to_bits()).collect(), want.iter().map(|x| x.to_bits()).collect());
+            assert_eq!(g, e, "columns {c0}..{}", c0 + w);
+        }
     }
 }

@@ -206,6 +206,15 @@ fn softmax_attention<T: Real>(q: &Array2<T>, k: &Array2<T>, v: &Array2<T>, heads
     let m = k.ncols();
     let dh = d / heads;
     let tiles = n.div_ceil(QUERY_TILE);
+    if let (Some(q32), Some(k32), Some(v32)) = (as_f32(q), as_f32(k), as_f32(v)) {
+        // SAFETY: T is f32 (as_f32 checked the type), so `out` is an Array2<f32>.
+        let out32 = unsafe { &mut *(out as *mut Array2<T> as *mut Array2<f32>) };
+        let (qs, ks, vs) = (q32.as_slice().unwrap(), k32.as_slice().unwrap(), v32.as_slice().unwrap());
+        let os = out32.as_slice_mut().unwrap();
+        if crate::nn::kernels::softmax_attention_f32(qs, ks, vs, d, n, m, heads, QUERY_TILE, os) {
+            return;
+        }
+    }
     let scale = T::of((dh as f64).powf(-0.5));
     // Values as (M, dh) per head, so that the product with the scores reads both operands
     // row-contiguously: v_t[h][j][c] = v[h·dh + c][j].
@@ -279,6 +288,17 @@ fn softmax_attention<T: Real>(q: &Array2<T>, k: &Array2<T>, v: &Array2<T>, heads
             }
         })
     });
+}
+
+/// `a` as an f32 array when `T` is f32: the fused kernels exist for f32 only; f64 keeps the generic
+/// path (and so its exact sequence of operations).
+fn as_f32<T: Real>(a: &Array2<T>) -> Option<&Array2<f32>> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: T and f32 are the same type.
+        Some(unsafe { &*(a as *const Array2<T> as *const Array2<f32>) })
+    } else {
+        None
+    }
 }
 
 /// `out (dh, N) = (kvᵀ φq) / (ksumᵀ φq)` with `kv = φk vᵀ (F, dh)`, `ksum = Σ_m φk (F)`.

@@ -21,11 +21,13 @@
 use ndarray::{Array2, ArrayView2};
 
 use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::Real;
+use crate::real::{with_scratch, Real};
 
-/// Rows per work unit of the row update, columns per work unit of the column update.
+/// Rows per work unit of the row update, columns per work unit of the column update. A column
+/// unit reads its `rows × COL_CHUNK` strip twice (maximum, then sum), so the strip is sized to stay
+/// in L2 (512 KiB at 2048 rows); columns are independent, so the size does not change results.
 const ROW_CHUNK: usize = 32;
-const COL_CHUNK: usize = 256;
+const COL_CHUNK: usize = 64;
 
 /// `(M+1, N+1)` log assignment of `scores (M, N)` (see the module docs).
 pub fn log_optimal_transport<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, reg: T) -> Array2<T> {
@@ -59,70 +61,35 @@ pub fn log_optimal_transport<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, ite
     out
 }
 
-/// PyTorch's treatment of the maximum in `logsumexp`.
-#[inline]
-fn finite_or_zero<T: Real>(mx: T) -> T {
-    if mx.is_infinite() {
-        T::zero()
-    } else {
-        mx
-    }
-}
-
 /// `u_i = log_a_i − logsumexp_j(Z_ij + v_j)`.
 fn update_rows<T: Real>(z: &Array2<T>, v: &[T], log_a: &[T], u: &mut [T]) {
     let (rows, cols) = z.dim();
     let up = SharedMut(u.as_mut_ptr());
     let zs = z.as_slice().expect("standard layout");
     for_each_unit(rows.div_ceil(ROW_CHUNK), |unit| {
-        let mut buf = vec![T::zero(); cols];
-        for i in unit * ROW_CHUNK..rows.min((unit + 1) * ROW_CHUNK) {
-            let zrow = &zs[i * cols..(i + 1) * cols];
-            for j in 0..cols {
-                buf[j] = zrow[j] + v[j];
+        with_scratch::<T, _>(cols, |buf| {
+            for i in unit * ROW_CHUNK..rows.min((unit + 1) * ROW_CHUNK) {
+                let lse = T::logsumexp_plus(&zs[i * cols..(i + 1) * cols], v, buf);
+                // SAFETY: unit writes only u[i] for its own rows.
+                unsafe { *up.at(i) = log_a[i] - lse };
             }
-            let mx = finite_or_zero(T::max_of(&buf));
-            let lse = T::exp_shifted_sum(&mut buf, mx).ln() + mx;
-            // SAFETY: unit writes only u[i] for its own rows.
-            unsafe { *up.at(i) = log_a[i] - lse };
-        }
+        })
     });
 }
 
 /// `v_j = log_b_j − logsumexp_i(Z_ij + u_i)`.
 fn update_cols<T: Real>(z: &Array2<T>, u: &[T], log_b: &[T], v: &mut [T]) {
-    let (rows, cols) = z.dim();
+    let (_, cols) = z.dim();
     let vp = SharedMut(v.as_mut_ptr());
     let zs = z.as_slice().expect("standard layout");
     for_each_unit(cols.div_ceil(COL_CHUNK), |unit| {
         let c0 = unit * COL_CHUNK;
         let w = COL_CHUNK.min(cols - c0);
-        let mut mx = vec![T::neg_infinity(); w];
-        for i in 0..rows {
-            let zrow = &zs[i * cols + c0..i * cols + c0 + w];
-            for j in 0..w {
-                let t = zrow[j] + u[i];
-                if t > mx[j] {
-                    mx[j] = t;
-                }
-            }
-        }
-        mx.iter_mut().for_each(|x| *x = finite_or_zero(*x));
-        let mut sum = vec![T::zero(); w];
-        let mut buf = vec![T::zero(); w];
-        for i in 0..rows {
-            let zrow = &zs[i * cols + c0..i * cols + c0 + w];
-            for j in 0..w {
-                buf[j] = (zrow[j] + u[i]) - mx[j];
-            }
-            T::exp_shifted_sum(&mut buf, T::zero());
-            for j in 0..w {
-                sum[j] += buf[j];
-            }
-        }
+        let mut lse = [T::zero(); COL_CHUNK];
+        T::logsumexp_cols_plus(zs, cols, c0, u, &mut lse[..w]);
         for j in 0..w {
             // SAFETY: unit writes only v[c0 .. c0 + w].
-            unsafe { *vp.at(c0 + j) = log_b[c0 + j] - (sum[j].ln() + mx[j]) };
+            unsafe { *vp.at(c0 + j) = log_b[c0 + j] - lse[j] };
         }
     });
 }

@@ -1,0 +1,600 @@
+//! Hand-written f32 kernels for the hot loop of the matcher: softmax attention.
+//!
+//! # Why
+//! Calling a general gemm twice per (head, query tile) spends much of its time packing: it packs
+//! the head's keys again for every query tile and the whole `t × M` score block for the product with
+//! the values. The kernels here instead choose layouts in which every operand is already read
+//! contiguously, so nothing is packed inside a work unit, and the softmax runs on scores that are
+//! still in cache.
+//!
+//! # Layout
+//! Queries `q` are `(D, N)` and keys `k` are `(D, M)`, channel-major, so `QW` consecutive queries of
+//! one channel are contiguous. A work unit (head `h`, query tile `t0 .. t0 + t`, the same units as
+//! the generic path) works on panels of `QW = 2 × lanes` queries (32 with AVX-512, 16 with AVX2)
+//! and keeps the scores **transposed**, key-major:
+//!
+//! ```text
+//! S[j][i] = scale·log2(e) · Σ_c k_h[c][j] · q_h[c][t0 + i]        (M × QW, one panel)
+//! ```
+//!
+//! - **scores**: an `KB keys × QW queries` block of `S` lives in `2·KB` vector registers; for each
+//!   channel the kernel loads the two query vectors and broadcasts the `KB` keys, which are
+//!   pre-packed once per call as `[head][key block][channel][KB]` so that a block is one contiguous
+//!   stream. The softmax maximum of every query is a lane-wise `max` over the rows as they are
+//!   stored.
+//! - **softmax**: along a row of `S` the lanes are queries, so `exp` and the running sums are plain
+//!   lane-wise vector operations over the rows, with no horizontal reductions. The scale carries
+//!   `log2(e)`, so the exponential is `2^x` of `x ≤ 0` (see [`x86`]).
+//! - **values**: `outᵀ[c][i] = Σ_j v_t[j][c] · S[j][i]` with the values pre-transposed to `(M, dh)`
+//!   per head: `CB channels × QW queries` accumulate in registers, `S` rows are loaded and the `CB`
+//!   values of key `j` (contiguous in `v_t`) are broadcast. The result `(dh, QW)` is already in the
+//!   channel-major layout of `out`. Keys are processed in blocks of [`JB`], exponentiated just
+//!   before use so that the block (and its values) stay in L1 for the `dh / CB` channel passes.
+//!
+//! A unit holds one `M × QW` panel of scores at a time (a quarter of a `QUERY_TILE × M` block with
+//! AVX-512). Every unit performs a fixed sequence of operations that depends only on the problem
+//! size, so results do not depend on the thread count; they do depend on the instruction set (as
+//! the gemm path's do), because AVX-512 and AVX2 use different panel widths.
+
+/// Keys per block of the value product: `JB × QW` scores plus `JB × dh` values stay in L1.
+pub const JB: usize = 128;
+
+/// Softmax attention of all heads with a fused kernel, if this CPU has one for this shape.
+///
+/// `q (D, N)`, `k (D, M)`, `v (D, M)` and `out (D, N)` are standard-layout slices; `query_tile` is
+/// the work-unit size of the caller. Returns `false`, without touching `out`, when no kernel
+/// applies; the caller then runs the generic path.
+#[allow(clippy::too_many_arguments)]
+pub fn softmax_attention_f32(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    d: usize,
+    n: usize,
+    m: usize,
+    heads: usize,
+    query_tile: usize,
+    out: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let dh = d / heads;
+        if m == 0 || dh == 0 || d != dh * heads {
+            return false;
+        }
+        assert!(q.len() == d * n && k.len() == d * m && v.len() == d * m && out.len() == d * n);
+        let shape = x86::Shape { n, m, dh, heads, query_tile };
+        if std::arch::is_x86_feature_detected!("avx512f") && dh % x86::CB_512 == 0 {
+            x86::attention(x86::Isa::Avx512, shape, q, k, v, out);
+            return true;
+        }
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && dh % x86::CB_256 == 0
+        {
+            x86::attention(x86::Isa::Avx2, shape, q, k, v, out);
+            return true;
+        }
+    }
+    let _ = (q, k, v, d, n, m, heads, query_tile, out);
+    false
+}
+
+/// The x86-64 kernels, written once over a small vector abstraction ([`x86::Simd`]) and
+/// instantiated for AVX-512 (16 lanes, 32 registers) and AVX2+FMA (8 lanes, 16 registers).
+///
+/// The exponential: with `x = S[j][i] − max_j S[j][i] ≤ 0` in base-2 units, `n = round(x)` (by the
+/// `1.5·2²³` trick), `r = x − n ∈ [−½, ½]` exactly (Sterbenz), `2^r` by a degree-5 polynomial
+/// (relative error 7.5e-8 on `[−½, ½]`, fitted for this kernel), times `2^n` built in the exponent
+/// bits. `x` is clamped below at −126 so that `2^n` stays a normal number; `2^−126 ≈ 1.2e-38`
+/// instead of a smaller weight is far below the rounding of the row sum, which is at least 1.
+#[cfg(target_arch = "x86_64")]
+// The AVX-512 intrinsics are stable since Rust 1.89; `real.rs` already needs 1.89 for its
+// `avx512f` target feature, so this adds no new requirement. Index loops over the register
+// arrays are deliberate (they fully unroll).
+#[allow(clippy::incompatible_msrv, clippy::needless_range_loop)]
+mod x86 {
+    use super::*;
+    use crate::parallel::{for_each_unit, SharedMut};
+    use crate::real::with_scratch;
+    use std::arch::x86_64::*;
+
+    /// Channels per register block of the value product.
+    pub const CB_512: usize = 8;
+    pub const CB_256: usize = 4;
+    /// Keys per register block of the score product.
+    const KB_512: usize = 12;
+    const KB_256: usize = 6;
+    /// Query vectors per panel (so `QW = NV × lanes`).
+    const NV: usize = 2;
+
+    #[derive(Clone, Copy, PartialEq, Eq)]
+    pub enum Isa {
+        Avx512,
+        Avx2,
+    }
+
+    #[derive(Clone, Copy)]
+    pub struct Shape {
+        pub n: usize,
+        pub m: usize,
+        pub dh: usize,
+        pub heads: usize,
+        pub query_tile: usize,
+    }
+
+    /// The vector operations the kernels use. Every method is a single instruction (or two for
+    /// `pow2`), always inlined into a `#[target_feature]` function that enables it.
+    pub trait Simd: Copy {
+        const LANES: usize;
+        unsafe fn splat(x: f32) -> Self;
+        unsafe fn load(p: *const f32) -> Self;
+        unsafe fn store(p: *mut f32, v: Self);
+        unsafe fn add(a: Self, b: Self) -> Self;
+        unsafe fn sub(a: Self, b: Self) -> Self;
+        unsafe fn mul(a: Self, b: Self) -> Self;
+        unsafe fn div(a: Self, b: Self) -> Self;
+        /// `max(a, b)`; `b` when either is NaN (the x86 rule).
+        unsafe fn max(a: Self, b: Self) -> Self;
+        /// `a·b + c` with one rounding.
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self;
+        /// The float whose bits are `(bits(t) + c) << 23`.
+        unsafe fn exponent(t: Self, c: i32) -> Self;
+    }
+
+    #[derive(Clone, Copy)]
+    struct Z(__m512);
+    #[derive(Clone, Copy)]
+    struct Y(__m256);
+
+    // SAFETY (both impls): the callers guarantee that the CPU has the instruction set (they are
+    // only reached from functions compiled with it, after runtime detection) and that pointers
+    // address `LANES` readable/writable floats.
+    impl Simd for Z {
+        const LANES: usize = 16;
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> Self {
+            Z(_mm512_set1_ps(x))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Z(_mm512_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: Self) {
+            _mm512_storeu_ps(p, v.0)
+        }
+        #[inline(always)]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            Z(_mm512_add_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn sub(a: Self, b: Self) -> Self {
+            Z(_mm512_sub_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn mul(a: Self, b: Self) -> Self {
+            Z(_mm512_mul_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn div(a: Self, b: Self) -> Self {
+            Z(_mm512_div_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn max(a: Self, b: Self) -> Self {
+            Z(_mm512_max_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+            Z(_mm512_fmadd_ps(a.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn exponent(t: Self, c: i32) -> Self {
+            let i = _mm512_add_epi32(_mm512_castps_si512(t.0), _mm512_set1_epi32(c));
+            Z(_mm512_castsi512_ps(_mm512_slli_epi32::<23>(i)))
+        }
+    }
+
+    impl Simd for Y {
+        const LANES: usize = 8;
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> Self {
+            Y(_mm256_set1_ps(x))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Y(_mm256_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: Self) {
+            _mm256_storeu_ps(p, v.0)
+        }
+        #[inline(always)]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            Y(_mm256_add_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn sub(a: Self, b: Self) -> Self {
+            Y(_mm256_sub_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn mul(a: Self, b: Self) -> Self {
+            Y(_mm256_mul_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn div(a: Self, b: Self) -> Self {
+            Y(_mm256_div_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn max(a: Self, b: Self) -> Self {
+            Y(_mm256_max_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+            Y(_mm256_fmadd_ps(a.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn exponent(t: Self, c: i32) -> Self {
+            let i = _mm256_add_epi32(_mm256_castps_si256(t.0), _mm256_set1_epi32(c));
+            Y(_mm256_castsi256_ps(_mm256_slli_epi32::<23>(i)))
+        }
+    }
+
+    /// `2^x` for `x ≤ 0` (and NaN → NaN); see the module docs.
+    #[inline(always)]
+    unsafe fn exp2_nonpositive<V: Simd>(x: V) -> V {
+        // Adding 1.5·2^23 rounds to the nearest integer in the low mantissa bits.
+        const ROUND: f32 = 12_582_912.0;
+        const C: [f32; 6] =
+            [1.000_000_1, 6.931_469_4e-1, 2.402_212e-1, 5.550_713_5e-2, 9.675_541e-3, 1.327_646_7e-3];
+        // Clamp first (NaN stays NaN: `max` returns its second operand then).
+        let x = V::max(V::splat(-126.0), x);
+        let t = V::add(x, V::splat(ROUND));
+        let nf = V::sub(t, V::splat(ROUND));
+        let r = V::sub(x, nf);
+        let mut p = V::splat(C[5]);
+        p = V::fma(p, r, V::splat(C[4]));
+        p = V::fma(p, r, V::splat(C[3]));
+        p = V::fma(p, r, V::splat(C[2]));
+        p = V::fma(p, r, V::splat(C[1]));
+        p = V::fma(p, r, V::splat(C[0]));
+        // bits(t) = bits(ROUND) + n, so (bits(t) + 127 − bits(ROUND)) << 23 is 2^n for n ≥ −126.
+        let scale = V::exponent(t, 127 - ROUND.to_bits() as i32);
+        V::mul(p, scale)
+    }
+
+    thread_local! {
+        /// The calling thread's buffer for the packed keys and values, reused across calls.
+        static PACKED: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    }
+
+    /// Read-only inputs shared by all units of one call.
+    struct Packed<'a> {
+        shape: Shape,
+        q: &'a [f32],
+        /// Keys as `[head][key block][channel][KB]`, zero beyond `M`.
+        kp: &'a [f32],
+        /// Values as `[head][key][channel]`.
+        vt: &'a [f32],
+        /// `dh^−½ · log2(e)`.
+        scale: f32,
+    }
+
+    pub fn attention(isa: Isa, shape: Shape, q: &[f32], k: &[f32], v: &[f32], out: &mut [f32]) {
+        let Shape { n, m, dh, heads, query_tile } = shape;
+        let kb = if isa == Isa::Avx512 { KB_512 } else { KB_256 };
+        let nb = m.div_ceil(kb);
+        let (kp_len, vt_len) = (heads * nb * dh * kb, heads * m * dh);
+        // Reused across calls: a fresh allocation of this size is fresh pages, and faulting them
+        // in cost about as much as the packing itself.
+        let mut packed = PACKED.with(|c| c.take());
+        if packed.len() < kp_len + vt_len {
+            packed.resize(kp_len + vt_len, 0.0);
+        }
+        let (kp, vt) = packed.split_at_mut(kp_len);
+        let vt = &mut vt[..vt_len];
+        let (kpp, vtp) = (SharedMut(kp.as_mut_ptr()), SharedMut(vt.as_mut_ptr()));
+        for_each_unit(heads, |h| {
+            // SAFETY: head h writes only its own blocks kp[h·nb·dh·kb ..][.. nb·dh·kb] and
+            // vt[h·m·dh ..][.. m·dh], which are inside the slices (b < nb, c < dh, r < kb, j < m).
+            unsafe {
+                let kh = kpp.at(h * nb * dh * kb);
+                let vh = vtp.at(h * m * dh);
+                // Keys: block-major, so that both sides of the copy are runs.
+                for b in 0..nb {
+                    let (j0, cnt) = (b * kb, kb.min(m - b * kb));
+                    for c in 0..dh {
+                        let dst = kh.add((b * dh + c) * kb);
+                        std::ptr::copy_nonoverlapping(k.as_ptr().add((h * dh + c) * m + j0), dst, cnt);
+                        for r in cnt..kb {
+                            *dst.add(r) = 0.0;
+                        }
+                    }
+                }
+                // Values: transposed in blocks of 16 keys, so that the reads are whole cache
+                // lines and the writes stay within 16 rows of `vt`.
+                for j0 in (0..m).step_by(16) {
+                    let cnt = 16.min(m - j0);
+                    for c in 0..dh {
+                        let src = &v[(h * dh + c) * m + j0..][..cnt];
+                        for (jj, &x) in src.iter().enumerate() {
+                            *vh.add((j0 + jj) * dh + c) = x;
+                        }
+                    }
+                }
+            }
+        });
+        let scale = ((dh as f64).powf(-0.5) * std::f64::consts::LOG2_E) as f32;
+        let p = Packed { shape, q, kp: &*kp, vt: &*vt, scale };
+        let tiles = n.div_ceil(query_tile);
+        let qw = NV * if isa == Isa::Avx512 { 16 } else { 8 };
+        let op = SharedMut(out.as_mut_ptr());
+        for_each_unit(heads * tiles, |unit| {
+            let h = unit / tiles;
+            let t0 = (unit % tiles) * query_tile;
+            let t = query_tile.min(n - t0);
+            let tp = t.div_ceil(qw) * qw;
+            // 16 spare floats to align the buffers to a cache line (see `unit`).
+            with_scratch::<f32, _>(dh * tp + m * qw + dh * qw + 16, |buf| {
+                // SAFETY: the ISA was detected by the caller; the unit writes only rows
+                // [h·dh, (h+1)·dh) × columns [t0, t0 + t) of `out`, which no other unit writes.
+                unsafe {
+                    match isa {
+                        Isa::Avx512 => unit_avx512(&p, h, t0, t, buf, op),
+                        Isa::Avx2 => unit_avx2(&p, h, t0, t, buf, op),
+                    }
+                }
+            })
+        });
+        PACKED.with(|c| c.set(packed));
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn unit_avx512(p: &Packed<'_>, h: usize, t0: usize, t: usize, buf: &mut [f32], out: SharedMut<f32>) {
+        unit::<Z, KB_512, CB_512>(p, h, t0, t, buf, out)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn unit_avx2(p: &Packed<'_>, h: usize, t0: usize, t: usize, buf: &mut [f32], out: SharedMut<f32>) {
+        unit::<Y, KB_256, CB_256>(p, h, t0, t, buf, out)
+    }
+
+    /// One work unit: queries `t0 .. t0 + t` of head `h`, panel by panel.
+    ///
+    /// # Safety
+    /// The CPU supports `V`; `out` is the `(D, N)` output, of which this unit owns rows
+    /// `[h·dh, (h+1)·dh)` × columns `[t0, t0 + t)`.
+    #[inline(always)]
+    unsafe fn unit<V: Simd, const KB: usize, const CB: usize>(
+        p: &Packed<'_>,
+        h: usize,
+        t0: usize,
+        t: usize,
+        buf: &mut [f32],
+        out: SharedMut<f32>,
+    ) {
+        let Shape { n, m, dh, .. } = p.shape;
+        let qw = NV * V::LANES;
+        let tp = t.div_ceil(qw) * qw;
+        let nb = m.div_ceil(KB);
+        {
+            // Cache-line aligned, so that no vector access straddles two lines (all offsets below
+            // are multiples of 16 floats).
+            let skip = buf.as_ptr().align_offset(64).min(16);
+            let (qpk, rest) = buf[skip..].split_at_mut(dh * tp);
+            let (s, acc) = rest.split_at_mut(m * qw);
+            // The tile's queries, zero-padded to whole panels (padded lanes are never written out).
+            for c in 0..dh {
+                let src = &p.q[(h * dh + c) * n + t0..][..t];
+                let dst = &mut qpk[c * tp..][..tp];
+                dst[..t].copy_from_slice(src);
+                dst[t..].fill(0.0);
+            }
+            let kh = &p.kp[h * nb * dh * KB..][..nb * dh * KB];
+            let vh = &p.vt[h * m * dh..][..m * dh];
+            for panel in 0..tp / qw {
+                let i0 = panel * qw;
+                // SAFETY: qpk has dh rows of tp ≥ i0 + qw floats; kh has nb blocks of dh·KB; s has
+                // m rows of qw; vh has m rows of dh with dh % CB == 0; acc has dh rows of qw.
+                let mx = scores::<V, KB>(qpk[i0..].as_ptr(), tp, kh.as_ptr(), nb, dh, m, p.scale, s.as_mut_ptr());
+                let sums = weighted_values::<V, CB>(s.as_mut_ptr(), m, vh.as_ptr(), dh, mx, acc.as_mut_ptr());
+                for c in 0..dh {
+                    let row = acc.as_mut_ptr().add(c * qw);
+                    for (l, &sum) in sums.iter().enumerate() {
+                        let x = row.add(l * V::LANES);
+                        V::store(x, V::div(V::load(x), sum));
+                    }
+                    let valid = qw.min(t - i0);
+                    // SAFETY: row h·dh + c, columns t0 + i0 .. t0 + i0 + valid ⊂ the unit's block.
+                    std::ptr::copy_nonoverlapping(row, out.at((h * dh + c) * n + t0 + i0), valid);
+                }
+            }
+        }
+    }
+
+    /// Writes the panel's scores `S (m × QW)` (base-2 units) and returns each query's maximum.
+    ///
+    /// # Safety
+    /// `q` addresses `dh` rows (stride `q_stride`) of `QW` floats, `kp` `nb` packed blocks of
+    /// `dh × KB`, `s` `m × QW` writable floats.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn scores<V: Simd, const KB: usize>(
+        q: *const f32,
+        q_stride: usize,
+        kp: *const f32,
+        nb: usize,
+        dh: usize,
+        m: usize,
+        scale: f32,
+        s: *mut f32,
+    ) -> [V; NV] {
+        let qw = NV * V::LANES;
+        let scale = V::splat(scale);
+        let mut mx = [V::splat(f32::NEG_INFINITY); NV];
+        for b in 0..nb {
+            let mut acc = [[V::splat(0.0); NV]; KB];
+            let kb = kp.add(b * dh * KB);
+            for c in 0..dh {
+                let mut qv = [V::splat(0.0); NV];
+                for (l, x) in qv.iter_mut().enumerate() {
+                    *x = V::load(q.add(c * q_stride + l * V::LANES));
+                }
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let kv = V::splat(*kb.add(c * KB + r));
+                    for l in 0..NV {
+                        a[l] = V::fma(qv[l], kv, a[l]);
+                    }
+                }
+            }
+            let valid = KB.min(m - b * KB);
+            for (r, a) in acc.iter().enumerate() {
+                if r < valid {
+                    let row = s.add((b * KB + r) * qw);
+                    for l in 0..NV {
+                        let x = V::mul(a[l], scale);
+                        mx[l] = V::max(x, mx[l]);
+                        V::store(row.add(l * V::LANES), x);
+                    }
+                }
+            }
+        }
+        mx
+    }
+
+    /// Replaces the panel's scores by `2^(S − max)`, and accumulates
+    /// `acc (dh × QW) = Σ_j v_t[j][c] · S[j][i]`; returns the per-query sums of the weights.
+    ///
+    /// # Safety
+    /// `s` addresses `m × QW` floats, `vt` `m × dh` with `dh % CB == 0`, `acc` `dh × QW` writable.
+    #[inline(always)]
+    unsafe fn weighted_values<V: Simd, const CB: usize>(
+        s: *mut f32,
+        m: usize,
+        vt: *const f32,
+        dh: usize,
+        mx: [V; NV],
+        acc: *mut f32,
+    ) -> [V; NV] {
+        let qw = NV * V::LANES;
+        let mut sums = [V::splat(0.0); NV];
+        let mut j0 = 0;
+        while j0 < m {
+            let jl = JB.min(m - j0);
+            // Block sums first, then added to the totals: shorter chains of rounding errors.
+            let mut bs = [V::splat(0.0); NV];
+            for j in j0..j0 + jl {
+                let row = s.add(j * qw);
+                for l in 0..NV {
+                    let e = exp2_nonpositive(V::sub(V::load(row.add(l * V::LANES)), mx[l]));
+                    V::store(row.add(l * V::LANES), e);
+                    bs[l] = V::add(bs[l], e);
+                }
+            }
+            for l in 0..NV {
+                sums[l] = V::add(sums[l], bs[l]);
+            }
+            for c0 in (0..dh).step_by(CB) {
+                let mut a = [[V::splat(0.0); NV]; CB];
+                if j0 > 0 {
+                    for (cc, ac) in a.iter_mut().enumerate() {
+                        for (l, x) in ac.iter_mut().enumerate() {
+                            *x = V::load(acc.add((c0 + cc) * qw + l * V::LANES));
+                        }
+                    }
+                }
+                for j in j0..j0 + jl {
+                    let row = s.add(j * qw);
+                    let mut w = [V::splat(0.0); NV];
+                    for (l, x) in w.iter_mut().enumerate() {
+                        *x = V::load(row.add(l * V::LANES));
+                    }
+                    let vr = vt.add(j * dh + c0);
+                    for (cc, ac) in a.iter_mut().enumerate() {
+                        let x = V::splat(*vr.add(cc));
+                        for l in 0..NV {
+                            ac[l] = V::fma(w[l], x, ac[l]);
+                        }
+                    }
+                }
+                for (cc, ac) in a.iter().enumerate() {
+                    for l in 0..NV {
+                        V::store(acc.add((c0 + cc) * qw + l * V::LANES), ac[l]);
+                    }
+                }
+            }
+            j0 += jl;
+        }
+        sums
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// A plain f64 reference of the attention of one head layout (see the module docs).
+    fn reference(q: &[f32], k: &[f32], v: &[f32], d: usize, n: usize, m: usize, heads: usize) -> Vec<f64> {
+        let dh = d / heads;
+        let scale = (dh as f64).powf(-0.5);
+        let mut out = vec![0.0f64; d * n];
+        for h in 0..heads {
+            for i in 0..n {
+                let s: Vec<f64> = (0..m)
+                    .map(|j| {
+                        (0..dh).map(|c| q[(h * dh + c) * n + i] as f64 * k[(h * dh + c) * m + j] as f64).sum::<f64>()
+                            * scale
+                    })
+                    .collect();
+                let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                for c in 0..dh {
+                    let o: f64 = (0..m).map(|j| e[j] * v[(h * dh + c) * m + j] as f64).sum();
+                    out[(h * dh + c) * n + i] = o / sum;
+                }
+            }
+        }
+        out
+    }
+
+    fn data(len: usize, seed: u64, amp: f32) -> Vec<f32> {
+        let mut s = seed;
+        (0..len)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * amp
+            })
+            .collect()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn fused_attention_matches_reference_on_every_isa() {
+        use super::x86::{attention, Isa, Shape};
+        let mut isas = Vec::new();
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            isas.push(Isa::Avx512);
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            isas.push(Isa::Avx2);
+        }
+        // Partial query tiles and panels, key counts off the block sizes, several head widths.
+        for &(d, heads, n, m, tile) in
+            &[(128, 4, 300, 77, 128), (64, 2, 33, 1, 128), (32, 1, 17, 130, 16), (48, 3, 200, 25, 128), (64, 1, 5, 300, 128)]
+        {
+            let q = data(d * n, 1, 6.0);
+            let k = data(d * m, 2, 6.0);
+            let v = data(d * m, 3, 2.0);
+            let want = reference(&q, &k, &v, d, n, m, heads);
+            for &isa in &isas {
+                let dh = d / heads;
+                if dh % if isa == Isa::Avx512 { super::x86::CB_512 } else { super::x86::CB_256 } != 0 {
+                    continue;
+                }
+                let mut out = vec![f32::NAN; d * n];
+                attention(isa, Shape { n, m, dh, heads, query_tile: tile }, &q, &k, &v, &mut out);
+                let worst = out.iter().zip(&want).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
+                assert!(worst < 2e-5, "d={d} heads={heads} n={n} m={m}: error {worst}");
+            }
+        }
+    }
+}
