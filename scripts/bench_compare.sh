@@ -27,7 +27,8 @@ sgemm = next((r["gflops_rate"] for r in rows if r.get("impl") == "numpy-sgemm"),
 rust = {(r["D"], r["N"]): r for r in rows if r.get("impl") == "openglue-rs"}
 torch = {(r["D"], r["N"]): r for r in rows if str(r.get("impl", "")).startswith("pytorch")}
 print(f"numpy sgemm (2 threads): {sgemm} GFLOP/s")
-print(f"{'D':>4} {'N':>5} {'rust s':>8} {'torch s':>8} {'speedup':>8} {'rust GF/s':>9} {'%sgemm':>7} {'torch %sgemm':>12} {'rust RSS MB':>11} {'torch RSS MB':>12}")
+print(f"{'D':>4} {'N':>5} {'rust s':>8} {'torch s':>8} {'speedup':>8} {'rust GF/s':>9} {'%sgemm':>7} {'torch %sgemm':>12} {'rust RSS MB':>16} {'torch RSS MB':>16}")
+print(f"{'':>75} {'(peak, +compute)':>16} {'(peak, +compute)':>16}")
 for key in sorted(rust):
     r, t = rust[key], torch.get(key)
     if t is None:
@@ -35,6 +36,7 @@ for key in sorted(rust):
     share = lambda x: f"{100 * x / sgemm:.0f}%" if sgemm else "?"
     print(f"{key[0]:>4} {key[1]:>5} {r['seconds']:>8.3f} {t['seconds']:>8.3f} {t['seconds'] / r['seconds']:>7.2f}x "
           f"{r['gflops_rate']:>9.1f} {share(r['gflops_rate']):>7} {share(t['gflops_rate']):>12} "
-          f"{r['peak_rss_mb']:>11.0f} {t['peak_rss_mb']:>12.0f}")
+          f"{r['peak_rss_mb']:>9.0f} +{r['peak_rss_mb'] - r['rss_after_setup_mb']:<6.0f} "
+          f"{t['peak_rss_mb']:>9.0f} +{t.get('peak_rss_delta_mb', float('nan')):<6.0f}")
 PYEOF
 rm -f "$out"
