@@ -21,6 +21,7 @@
 
 pub mod error;
 pub mod features;
+pub mod geometry;
 pub mod nn;
 mod parallel;
 pub mod real;

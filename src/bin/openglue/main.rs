@@ -7,7 +7,12 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+mod common;
+mod estimate;
+mod extract;
+
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use common::{check_outputs, read, write_atomic};
 use openglue::features::Features;
 use openglue::nn::weights::{load_weights, save_safetensors};
 use openglue::nn::{AttentionKind, ConfigHints, MatcherConfig, OpenGlue};
@@ -28,6 +33,10 @@ enum Command {
     MatchFeatures(MatchFeaturesArgs),
     /// Convert a Lightning .ckpt / .pth / safetensors model to safetensors with its full config.
     Convert(ConvertArgs),
+    /// Extract local features from an image into a features file.
+    Extract(extract::ExtractArgs),
+    /// Estimate two-view geometry (essential, fundamental, homography) from correspondences.
+    Estimate(estimate::EstimateArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -128,6 +137,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::MatchFeatures(a) => match_features(a),
         Command::Convert(a) => convert(a),
+        Command::Extract(a) => extract::run(a),
+        Command::Estimate(a) => estimate::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -136,42 +147,6 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
-}
-
-fn read(path: &Path) -> Result<Vec<u8>, Error> {
-    std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), message: format!("cannot read: {e}") })
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), message: format!("cannot write: {e}") };
-    let name = path.file_name().ok_or_else(|| Error::Io {
-        path: path.display().to_string(),
-        message: "not a file path".into(),
-    })?;
-    let tmp = path.with_file_name(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io(e)
-    })
-}
-
-/// Refuses outputs that would overwrite an input.
-fn check_outputs(inputs: &[&Path], outputs: &[&Path]) -> Result<(), Error> {
-    let canon = |p: &Path| std::fs::canonicalize(p).ok();
-    for o in outputs {
-        let Some(co) = canon(o) else { continue };
-        for i in inputs {
-            if canon(i).as_ref() == Some(&co) {
-                return Err(Error::Io {
-                    path: o.display().to_string(),
-                    message: "output path is also an input; refusing to overwrite it".into(),
-                });
-            }
-        }
-    }
-    Ok(())
 }
 
 fn load_features(path: &Path) -> Result<Features, Error> {
