@@ -22,6 +22,7 @@
 pub mod error;
 pub mod features;
 pub mod geometry;
+#[cfg(feature = "images")] pub mod image_io;
 pub mod nn;
 mod parallel;
 pub mod real;

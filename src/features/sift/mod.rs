@@ -1,0 +1,141 @@
+//! SIFT feature extraction.
+//!
+//! Flavour `sift-opencv` ([`sift_opencv`]): OpenGlue's `OPENCV_SIFT` (models/features/opencv/),
+//! what its released SIFT models were trained on:
+//!
+//! 1. `cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000).detectAndCompute` on the
+//!    8-bit grey image ([`opencv`] documents every step);
+//! 2. greedy radius NMS by response with radius `nms_diameter / 2` (default diameter 9;
+//!    [`crate::features::nms::radius_nms`]); `nms_diameter ≤ 0` skips it;
+//! 3. the `max_keypoints` strongest (all when 0), ordered by decreasing response, ties by
+//!    OpenCV's keypoint order (OpenGlue's `argpartition` leaves the order unspecified);
+//! 4. descriptors: RootSIFT (`d ← sqrt(d / ‖d‖₁)`), or L2-normalised with `rootsift = false`; an
+//!    all-zero descriptor stays zero (OpenGlue would divide 0 by 0);
+//! 5. LAF per keypoint (OpenGlue's `lafs_from_opencv_kpts`, mr_size 6): centre `kp.pt`, scale
+//!    `6·kp.size`, orientation `θ = −deg2rad(kp.angle)` (radians), all in f32; responses as OpenCV
+//!    reports them.
+//!
+//! Input: a [`GrayImage`] whose values are the 8-bit grey levels 0..=255 (as f32). Output
+//! keypoints are pixel `(x, y)`, pixel centres at integers.
+
+pub mod opencv;
+pub mod pyramid;
+
+use crate::error::{Error, Result};
+use crate::features::file::Features;
+use crate::features::laf::laf_from_center_scale_ori;
+use crate::features::nms::radius_nms;
+
+/// A grey image: row-major `(height, width)` values, pixel `(x, y)` at `pixels[y·width + x]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrayImage {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<f32>,
+}
+
+impl GrayImage {
+    /// Checks `pixels.len() == width·height`, `width, height ≥ 1` and finite values.
+    pub fn validate(&self, what: &str) -> Result<()> {
+        if self.width == 0 || self.height == 0 {
+            return Err(Error::invalid(what, format!("image is {}×{}, expected at least 1×1", self.width, self.height)));
+        }
+        if self.width.checked_mul(self.height) != Some(self.pixels.len()) {
+            return Err(Error::invalid(
+                what,
+                format!("{} pixels for a {}×{} image, expected width·height", self.pixels.len(), self.width, self.height),
+            ));
+        }
+        if let Some(i) = self.pixels.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(what, format!("pixel #{i} is {}, expected a finite value", self.pixels[i])));
+        }
+        Ok(())
+    }
+}
+
+/// Parameters of OpenGlue's `OPENCV_SIFT` (config/features/sift_opencv.yaml defaults).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SiftOpencvConfig {
+    /// Keep at most this many keypoints (0 = all). Default 2048.
+    pub max_keypoints: usize,
+    /// NMS diameter in pixels (≤ 0 disables NMS). Default 9.
+    pub nms_diameter: f32,
+    /// RootSIFT descriptors (else L2-normalised). Default true.
+    pub rootsift: bool,
+}
+
+impl Default for SiftOpencvConfig {
+    fn default() -> Self {
+        SiftOpencvConfig { max_keypoints: 2048, nms_diameter: 9.0, rootsift: true }
+    }
+}
+
+/// OpenCV's raw SIFT output: keypoints in OpenCV's order and their `(N, 128)` descriptors
+/// (integers 0..=255 as f32).
+pub fn opencv_detect_and_compute(image: &GrayImage) -> Result<(Vec<opencv::CvKeypoint>, Vec<f32>)> {
+    image.validate("sift-opencv input image")?;
+    let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);
+    let kps = opencv::detect(&pyr);
+    let desc = opencv::describe_all(&pyr, &kps);
+    Ok((kps, desc))
+}
+
+/// The `sift-opencv` flavour (see the module docs). `image` holds 8-bit grey levels as f32.
+pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Features> {
+    if !config.nms_diameter.is_finite() {
+        return Err(Error::invalid("sift-opencv nms_diameter", format!("{}, expected a finite number", config.nms_diameter)));
+    }
+    image.validate("sift-opencv input image")?;
+    let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);
+    let all = opencv::detect(&pyr);
+    let pts: Vec<[f32; 2]> = all.iter().map(|k| k.pt).collect();
+    let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
+    let mut keep = radius_nms(&pts, &resp, config.nms_diameter / 2.0)?;
+    if config.max_keypoints > 0 {
+        keep.truncate(config.max_keypoints);
+    }
+    // Descriptors only for the survivors (each descriptor depends on its keypoint alone).
+    let kps: Vec<opencv::CvKeypoint> = keep.iter().map(|&i| all[i]).collect();
+    let desc = opencv::describe_all(&pyr, &kps);
+    let dim = opencv::DESCRIPTOR_DIM;
+    let mut descriptors = Vec::with_capacity(keep.len() * dim);
+    let mut f = Features {
+        keypoints: Vec::with_capacity(keep.len()),
+        lafs: Vec::with_capacity(keep.len()),
+        responses: Vec::with_capacity(keep.len()),
+        descriptors: Vec::new(),
+        descriptor_dim: dim,
+        image_size: [image.width as u32, image.height as u32],
+    };
+    for (i, k) in kps.iter().enumerate() {
+        f.keypoints.push(k.pt);
+        let theta = (-k.angle).to_radians();
+        f.lafs.push(laf_from_center_scale_ori(k.pt, 6.0f32 * k.size, theta));
+        f.responses.push(k.response);
+        let d = &desc[i * dim..(i + 1) * dim];
+        let start = descriptors.len();
+        descriptors.extend_from_slice(d);
+        normalise_descriptor(&mut descriptors[start..], config.rootsift);
+    }
+    f.descriptors = descriptors;
+    Ok(f)
+}
+
+/// RootSIFT (`sqrt(d / ‖d‖₁)`) or L2 normalisation in place; zero vectors stay zero.
+pub fn normalise_descriptor(d: &mut [f32], rootsift: bool) {
+    if rootsift {
+        let l1: f32 = d.iter().map(|v| v.abs()).sum();
+        if l1 > 0.0 {
+            for v in d.iter_mut() {
+                *v = (*v / l1).sqrt();
+            }
+        }
+    } else {
+        let l2 = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if l2 > 0.0 {
+            for v in d.iter_mut() {
+                *v /= l2;
+            }
+        }
+    }
+}

@@ -1,0 +1,571 @@
+//! OpenCV's SIFT (`cv::SIFT`, modules/features2d/src/sift.dispatch.cpp and sift.simd.hpp), as
+//! `cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000)` runs it: nOctaveLayers
+//! `L = 3`, σ = 1.6, float (`sift_wt = float`) scale space. Written from the algorithm's definition
+//! and checked against cv2 (tests/features_sift_opencv.rs); no OpenCV code is copied.
+//!
+//! 1. Base image: the 8-bit grey input as f32 in 0..255, upsampled ×2 (`INTER_LINEAR`), blurred
+//!    with `σ₀ = sqrt(max(σ² − (2·0.5)², 0.01))` (0.5 is the assumed camera blur).
+//! 2. Octaves: `nOct = cvRound(log2(min(2W, 2H)) − 2) + 1`; in each, `L + 3` Gaussian images with
+//!    incremental blurs `σ_i = σ·k^(i−1)·sqrt(k² − 1)`, `k = 2^(1/L)`; octave `o > 0` starts from
+//!    image `L` of octave `o − 1` downsampled with `INTER_NEAREST`. DoG `D_i = G_{i+1} − G_i`.
+//! 3. Extrema: DoG layers `1..=L`, pixels at least 5 from the border; `v > 0` and `v ≥` all 26
+//!    neighbours, or `v < 0` and `v ≤` all 26 (OpenCV's pre-threshold `⌊0.5·c/L·255⌋` with
+//!    `c = −10000` passes everything).
+//! 4. Refinement (≤ 5 steps): with `D` scaled by 1/255, gradient by central differences (×½),
+//!    Hessian by second differences (cross terms ×¼); offset `x̂ = −H⁻¹∇D` by Cramer's rule in f32
+//!    (zero when `det H = 0`); stop when all `|x̂| < 0.5`, else move by `cvRound(x̂)` and reject when
+//!    leaving layers `1..=L` or the border. Not converged after 5 steps: rejected. Contrast
+//!    `D̂ = D + ½∇D·x̂`; the contrast test `|D̂|·L < c` never rejects; the edge test
+//!    `det ≤ 0 || tr²·e ≥ (e+1)²·det` with `e = −10000` rejects exactly the points with
+//!    `det(H_xy) ≤ 0`. Keypoint (octave coordinates scaled by `2^o`): `pt = (c + x̂_c, r + x̂_r)·2^o`,
+//!    `size = 2σ·2^((layer + x̂_s)/L)·2^o`, `response = |D̂|`.
+//! 5. Orientation: on Gaussian image `layer`, radius `cvRound(4.5·s)`, weight
+//!    `exp(−(i² + j²)/(2(1.5·s)²))`, `s = size/2/2^o`; gradients `dx = I(x+1) − I(x−1)`,
+//!    `dy = I(y−1) − I(y+1)`, angle by OpenCV's `fastAtan2` (a degree-7 polynomial, degrees);
+//!    36 bins (`cvRound(angle/10)`), smoothed with `[1, 4, 6, 4, 1]/16` circularly; each local peak
+//!    `≥ 0.8·max` gives a keypoint with parabolic bin interpolation, `angle = 360 − 10·bin` degrees.
+//! 6. Duplicates (equal pt, size, angle) removed after sorting by x, y, size (descending), angle,
+//!    response (descending), octave (descending) — OpenCV's `removeDuplicatedSorted`; then pt and
+//!    size are halved (the doubled base image), which maps a doubled-image pixel `p` to `p/2`.
+//! 7. Descriptor (4×4 cells × 8 orientation bins) on Gaussian image `layer` of the keypoint's
+//!    octave: cell width `3·s`, samples within `radius = cvRound(3s·√2·5/2)` rotated by the keypoint
+//!    angle, Gaussian weight `exp(−(c_rot² + r_rot²)/8)` in cell units, trilinear interpolation
+//!    over (row, column, orientation); L2 normalise, clip at 0.2·‖h‖, renormalise to 512 and round
+//!    to `0..=255` (OpenCV's float descriptors hold these integers).
+//!
+//! Keypoint coordinates are pixel `(x, y)` of the input image, pixel centres at integers (OpenCV's
+//! convention; note the ×2 upsampling makes OpenCV's `p/2` mapping biased by +0.25 px relative to
+//! exact pixel-centre geometry — reproduced as is). Angles are degrees, OpenCV's clockwise-positive
+//! convention in y-down images.
+
+use std::sync::Mutex;
+
+use super::pyramid::{cv_round, downsample_nearest_half, gaussian_blur, upsample2_linear, Plane};
+use crate::parallel::for_each_unit;
+
+const N_LAYERS: usize = 3;
+const SIGMA: f32 = 1.6;
+const INIT_SIGMA: f32 = 0.5;
+const IMG_BORDER: usize = 5;
+const MAX_INTERP_STEPS: usize = 5;
+const ORI_HIST_BINS: usize = 36;
+const ORI_SIG_FCTR: f32 = 1.5;
+const ORI_RADIUS: f32 = 4.5;
+const ORI_PEAK_RATIO: f32 = 0.8;
+const DESCR_WIDTH: usize = 4;
+const DESCR_HIST_BINS: usize = 8;
+const DESCR_SCL_FCTR: f32 = 3.0;
+const DESCR_MAG_THR: f32 = 0.2;
+const INT_DESCR_FCTR: f32 = 512.0;
+/// Descriptor length, 4·4·8.
+pub const DESCRIPTOR_DIM: usize = DESCR_WIDTH * DESCR_WIDTH * DESCR_HIST_BINS;
+const CONTRAST_THRESHOLD: f32 = -10000.0;
+const EDGE_THRESHOLD: f32 = -10000.0;
+
+/// One keypoint as OpenCV reports it (after the halving of step 6).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CvKeypoint {
+    /// Pixel `(x, y)` in the input image (pixel centres at integers).
+    pub pt: [f32; 2],
+    /// Diameter in input pixels (OpenCV's `KeyPoint::size`).
+    pub size: f32,
+    /// Degrees in `[0, 360)`, OpenCV's convention.
+    pub angle: f32,
+    /// `|D̂|` (OpenCV's `KeyPoint::response`).
+    pub response: f32,
+    /// Pyramid octave index (0 = the doubled image, i.e. OpenCV's octave −1).
+    pub pyr_octave: usize,
+    /// Scale-space layer `1..=3`.
+    pub layer: usize,
+    /// OpenCV's packed `octave` before the halving (used only for OpenCV's sort order).
+    packed_octave: i32,
+}
+
+/// The Gaussian pyramid: `octaves[o][i]`, `i in 0..L+3`.
+pub struct Pyramid {
+    pub gauss: Vec<Vec<Plane>>,
+    pub dog: Vec<Vec<Plane>>,
+}
+
+/// Builds OpenCV's Gaussian and DoG pyramids from an 8-bit-valued grey image (row-major
+/// `(h, w)`, values 0..255 as f32). `w, h ≥ 1`.
+pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
+    let src = Plane { w, h, data: pixels.to_vec() };
+    let dbl = upsample2_linear(&src);
+    let sig_diff = (SIGMA * SIGMA - INIT_SIGMA * INIT_SIGMA * 4.0).max(0.01).sqrt();
+    let base = gaussian_blur(&dbl, sig_diff as f64);
+    let n_oct = (cv_round((base.w.min(base.h) as f64).ln() / 2f64.ln() - 2.0) + 1).max(1) as usize;
+    let sigma = SIGMA as f64;
+    let k = 2f64.powf(1.0 / N_LAYERS as f64);
+    let mut sig = [sigma; N_LAYERS + 3];
+    for (i, s) in sig.iter_mut().enumerate().skip(1) {
+        let prev = k.powf((i - 1) as f64) * sigma;
+        let total = prev * k;
+        *s = (total * total - prev * prev).sqrt();
+    }
+    let mut gauss: Vec<Vec<Plane>> = Vec::with_capacity(n_oct);
+    let mut first = Some(base);
+    for o in 0..n_oct {
+        let start = if o == 0 {
+            first.take().unwrap()
+        } else {
+            let prev = &gauss[o - 1][N_LAYERS];
+            if prev.w < 2 || prev.h < 2 {
+                break;
+            }
+            downsample_nearest_half(prev)
+        };
+        let mut layers = Vec::with_capacity(N_LAYERS + 3);
+        layers.push(start);
+        for s in sig.iter().skip(1) {
+            let next = gaussian_blur(layers.last().unwrap(), *s);
+            layers.push(next);
+        }
+        gauss.push(layers);
+    }
+    let dog = gauss
+        .iter()
+        .map(|g| {
+            (0..N_LAYERS + 2)
+                .map(|i| Plane {
+                    w: g[i].w,
+                    h: g[i].h,
+                    data: g[i + 1].data.iter().zip(&g[i].data).map(|(a, b)| a - b).collect(),
+                })
+                .collect()
+        })
+        .collect();
+    Pyramid { gauss, dog }
+}
+
+/// OpenCV's `fastAtan2(y, x)` in degrees, `[0, 360]`.
+#[inline]
+pub fn fast_atan2_deg(y: f32, x: f32) -> f32 {
+    const R2D: f32 = (180.0 / std::f64::consts::PI) as f32;
+    let p1 = 0.999_787_84_f32 * R2D;
+    let p3 = -0.325_808_4_f32 * R2D;
+    let p5 = 0.155_578_65_f32 * R2D;
+    let p7 = -0.044_326_556_f32 * R2D;
+    let eps = f64::EPSILON as f32;
+    let (ax, ay) = (x.abs(), y.abs());
+    let mut a;
+    if ax >= ay {
+        let c = ay / (ax + eps);
+        let c2 = c * c;
+        a = (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c;
+    } else {
+        let c = ax / (ay + eps);
+        let c2 = c * c;
+        a = 90.0 - (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c;
+    }
+    if x < 0.0 {
+        a = 180.0 - a;
+    }
+    if y < 0.0 {
+        a = 360.0 - a;
+    }
+    a
+}
+
+#[inline]
+fn round_f32(v: f32) -> i32 {
+    v.round_ties_even() as i32
+}
+
+/// Step 4 for the extremum at (layer, r, c) of octave `o`; returns the keypoint (octave
+/// coordinates ×2^o, before the halving) and the final integer (layer, r, c).
+fn adjust_local_extremum(
+    dog: &[Plane],
+    o: usize,
+    mut layer: usize,
+    mut r: usize,
+    mut c: usize,
+) -> Option<(CvKeypoint, usize, usize, usize)> {
+    let img_scale = 1.0f32 / 255.0;
+    let deriv_scale = img_scale * 0.5;
+    let second_deriv_scale = img_scale;
+    let cross_deriv_scale = img_scale * 0.25;
+    let (mut xi, mut xr, mut xc) = (0f32, 0f32, 0f32);
+    let mut i = 0;
+    let (w, h) = (dog[layer].w, dog[layer].h);
+    while i < MAX_INTERP_STEPS {
+        let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+        let d = [
+            (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
+            (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
+            (next.at(c, r) - prev.at(c, r)) * deriv_scale,
+        ];
+        let v2 = img.at(c, r) * 2.0;
+        let dxx = (img.at(c + 1, r) + img.at(c - 1, r) - v2) * second_deriv_scale;
+        let dyy = (img.at(c, r + 1) + img.at(c, r - 1) - v2) * second_deriv_scale;
+        let dss = (next.at(c, r) + prev.at(c, r) - v2) * second_deriv_scale;
+        let dxy = (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1))
+            * cross_deriv_scale;
+        let dxs = (next.at(c + 1, r) - next.at(c - 1, r) - prev.at(c + 1, r) + prev.at(c - 1, r)) * cross_deriv_scale;
+        let dys = (next.at(c, r + 1) - next.at(c, r - 1) - prev.at(c, r + 1) + prev.at(c, r - 1)) * cross_deriv_scale;
+        let a = [[dxx, dxy, dxs], [dxy, dyy, dys], [dxs, dys, dss]];
+        let x = solve3(&a, &d);
+        xi = -x[2];
+        xr = -x[1];
+        xc = -x[0];
+        if xi.abs() < 0.5 && xr.abs() < 0.5 && xc.abs() < 0.5 {
+            break;
+        }
+        let big = (i32::MAX / 3) as f32;
+        if xi.abs() > big || xr.abs() > big || xc.abs() > big {
+            return None;
+        }
+        let nc = c as i64 + round_f32(xc) as i64;
+        let nr = r as i64 + round_f32(xr) as i64;
+        let nl = layer as i64 + round_f32(xi) as i64;
+        if nl < 1
+            || nl > N_LAYERS as i64
+            || nc < IMG_BORDER as i64
+            || nc >= (w - IMG_BORDER) as i64
+            || nr < IMG_BORDER as i64
+            || nr >= (h - IMG_BORDER) as i64
+        {
+            return None;
+        }
+        c = nc as usize;
+        r = nr as usize;
+        layer = nl as usize;
+        i += 1;
+    }
+    if i >= MAX_INTERP_STEPS {
+        return None;
+    }
+    let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+    let d = [
+        (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
+        (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
+        (next.at(c, r) - prev.at(c, r)) * deriv_scale,
+    ];
+    let t = d[0] * xc + d[1] * xr + d[2] * xi;
+    let contr = img.at(c, r) * img_scale + t * 0.5;
+    if contr.abs() * (N_LAYERS as f32) < CONTRAST_THRESHOLD {
+        return None;
+    }
+    let v2 = img.at(c, r) * 2.0;
+    let dxx = (img.at(c + 1, r) + img.at(c - 1, r) - v2) * second_deriv_scale;
+    let dyy = (img.at(c, r + 1) + img.at(c, r - 1) - v2) * second_deriv_scale;
+    let dxy = (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1))
+        * cross_deriv_scale;
+    let tr = dxx + dyy;
+    let det = dxx * dyy - dxy * dxy;
+    if det <= 0.0 || tr * tr * EDGE_THRESHOLD >= (EDGE_THRESHOLD + 1.0) * (EDGE_THRESHOLD + 1.0) * det {
+        return None;
+    }
+    let scale = (1u32 << o) as f32;
+    let kp = CvKeypoint {
+        pt: [(c as f32 + xc) * scale, (r as f32 + xr) * scale],
+        size: SIGMA * 2f32.powf((layer as f32 + xi) / N_LAYERS as f32) * scale * 2.0,
+        angle: 0.0,
+        response: contr.abs(),
+        pyr_octave: o,
+        layer,
+        packed_octave: o as i32 + ((layer as i32) << 8) + (round_f32((xi + 0.5) * 255.0) << 16),
+    };
+    Some((kp, layer, r, c))
+}
+
+/// `x = A⁻¹ b` by Cramer's rule in f32 (OpenCV's `Matx33f::solve(…, DECOMP_LU)`); zero when
+/// `det A = 0`.
+fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> [f32; 3] {
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[2][1] * a[1][2]) - a[0][1] * (a[1][0] * a[2][2] - a[2][0] * a[1][2])
+        + a[0][2] * (a[1][0] * a[2][1] - a[2][0] * a[1][1]);
+    if det == 0.0 {
+        return [0.0; 3];
+    }
+    let d = 1.0 / det;
+    [
+        d * (b[0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (b[1] * a[2][2] - a[1][2] * b[2])
+            + a[0][2] * (b[1] * a[2][1] - a[1][1] * b[2])),
+        d * (a[0][0] * (b[1] * a[2][2] - a[1][2] * b[2]) - b[0] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * b[2] - b[1] * a[2][0])),
+        d * (a[0][0] * (a[1][1] * b[2] - b[1] * a[2][1]) - a[0][1] * (a[1][0] * b[2] - b[1] * a[2][0])
+            + b[0] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])),
+    ]
+}
+
+/// Step 5: the smoothed 36-bin histogram at integer `(x, y)`; returns its maximum.
+fn orientation_hist(img: &Plane, x: usize, y: usize, radius: i64, sigma: f32, hist: &mut [f32; ORI_HIST_BINS]) -> f32 {
+    let n = ORI_HIST_BINS;
+    let expf_scale = -1.0f32 / (2.0 * sigma * sigma);
+    let mut temp = [0f32; ORI_HIST_BINS + 4];
+    let (w, h) = (img.w as i64, img.h as i64);
+    for i in -radius..=radius {
+        let yy = y as i64 + i;
+        if yy <= 0 || yy >= h - 1 {
+            continue;
+        }
+        for j in -radius..=radius {
+            let xx = x as i64 + j;
+            if xx <= 0 || xx >= w - 1 {
+                continue;
+            }
+            let (xu, yu) = (xx as usize, yy as usize);
+            let dx = img.at(xu + 1, yu) - img.at(xu - 1, yu);
+            let dy = img.at(xu, yu - 1) - img.at(xu, yu + 1);
+            let wgt = (((i * i + j * j) as f32) * expf_scale).exp();
+            let ori = fast_atan2_deg(dy, dx);
+            let mag = (dx * dx + dy * dy).sqrt();
+            let mut bin = round_f32((n as f32 / 360.0) * ori);
+            if bin >= n as i32 {
+                bin -= n as i32;
+            }
+            if bin < 0 {
+                bin += n as i32;
+            }
+            temp[bin as usize + 2] += wgt * mag;
+        }
+    }
+    temp[1] = temp[n + 1];
+    temp[0] = temp[n];
+    temp[n + 2] = temp[2];
+    temp[n + 3] = temp[3];
+    let mut maxval = 0f32;
+    for i in 0..n {
+        let t = &temp[i..i + 5];
+        hist[i] = (t[0] + t[4]) * (1.0 / 16.0) + (t[1] + t[3]) * (4.0 / 16.0) + t[2] * (6.0 / 16.0);
+        maxval = if i == 0 { hist[0] } else { maxval.max(hist[i]) };
+    }
+    maxval
+}
+
+/// Steps 3–6: the keypoints of the pyramid, in OpenCV's final order.
+pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
+    // Work units: (octave, layer, band of 32 rows).
+    const ROWS: usize = 32;
+    let mut units = Vec::new();
+    for (o, dog) in pyr.dog.iter().enumerate() {
+        let h = dog[0].h;
+        if h <= 2 * IMG_BORDER || dog[0].w <= 2 * IMG_BORDER {
+            continue;
+        }
+        for layer in 1..=N_LAYERS {
+            let mut r = IMG_BORDER;
+            while r < h - IMG_BORDER {
+                units.push((o, layer, r, (r + ROWS).min(h - IMG_BORDER)));
+                r += ROWS;
+            }
+        }
+    }
+    let slots: Vec<Mutex<Vec<CvKeypoint>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(units.len(), |u| {
+        let (o, layer, r0, r1) = units[u];
+        let dog = &pyr.dog[o];
+        let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+        let w = cur.w;
+        let mut out = Vec::new();
+        let mut hist = [0f32; ORI_HIST_BINS];
+        for r in r0..r1 {
+            for c in IMG_BORDER..w - IMG_BORDER {
+                let v = cur.at(c, r);
+                if !is_extremum(v, c, r, cur, prev, next) {
+                    continue;
+                }
+                let Some((mut kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) else { continue };
+                let scl_octv = kp.size * 0.5 / (1u32 << o) as f32;
+                let omax = orientation_hist(
+                    &pyr.gauss[o][l1],
+                    c1,
+                    r1_,
+                    round_f32(ORI_RADIUS * scl_octv) as i64,
+                    ORI_SIG_FCTR * scl_octv,
+                    &mut hist,
+                );
+                let mag_thr = omax * ORI_PEAK_RATIO;
+                let n = ORI_HIST_BINS;
+                for j in 0..n {
+                    let l = if j > 0 { j - 1 } else { n - 1 };
+                    let r2 = if j < n - 1 { j + 1 } else { 0 };
+                    if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= mag_thr {
+                        let mut bin = j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
+                        bin = if bin < 0.0 {
+                            n as f32 + bin
+                        } else if bin >= n as f32 {
+                            bin - n as f32
+                        } else {
+                            bin
+                        };
+                        kp.angle = 360.0 - (360.0 / n as f32) * bin;
+                        if (kp.angle - 360.0).abs() < f32::EPSILON {
+                            kp.angle = 0.0;
+                        }
+                        out.push(kp);
+                    }
+                }
+            }
+        }
+        *slots[u].lock().unwrap() = out;
+    });
+    let mut kps: Vec<CvKeypoint> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
+    // removeDuplicatedSorted.
+    kps.sort_by(|a, b| {
+        a.pt[0]
+            .total_cmp(&b.pt[0])
+            .then(a.pt[1].total_cmp(&b.pt[1]))
+            .then(b.size.total_cmp(&a.size))
+            .then(a.angle.total_cmp(&b.angle))
+            .then(b.response.total_cmp(&a.response))
+            .then(b.packed_octave.cmp(&a.packed_octave))
+    });
+    kps.dedup_by(|b, a| a.pt == b.pt && a.size == b.size && a.angle == b.angle);
+    for k in &mut kps {
+        k.pt = [k.pt[0] * 0.5, k.pt[1] * 0.5];
+        k.size *= 0.5;
+    }
+    kps
+}
+
+/// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).
+#[inline]
+fn is_extremum(v: f32, c: usize, r: usize, cur: &Plane, prev: &Plane, next: &Plane) -> bool {
+    let w = cur.w;
+    let idx = r * w + c;
+    let offs = [idx - w - 1, idx - w, idx - w + 1, idx - 1, idx + 1, idx + w - 1, idx + w, idx + w + 1];
+    if v > 0.0 {
+        offs.iter().all(|&i| v >= cur.data[i])
+            && v >= prev.data[idx]
+            && v >= next.data[idx]
+            && offs.iter().all(|&i| v >= prev.data[i] && v >= next.data[i])
+    } else if v < 0.0 {
+        offs.iter().all(|&i| v <= cur.data[i])
+            && v <= prev.data[idx]
+            && v <= next.data[idx]
+            && offs.iter().all(|&i| v <= prev.data[i] && v <= next.data[i])
+    } else {
+        false
+    }
+}
+
+/// Step 7: the 128 descriptor values (integers 0..=255 as f32) of keypoint `kp` into `dst`.
+pub fn describe(pyr: &Pyramid, kp: &CvKeypoint, dst: &mut [f32]) {
+    // Back to octave coordinates: OpenCV's octave = pyr_octave − 1, scale 2^(1 − pyr_octave).
+    let octave = kp.pyr_octave as i32 - 1;
+    let scale = if octave >= 0 { 1.0 / (1u32 << octave) as f32 } else { (1u32 << (-octave)) as f32 };
+    let size = kp.size * scale;
+    let ptf = [kp.pt[0] * scale, kp.pt[1] * scale];
+    let img = &pyr.gauss[kp.pyr_octave][kp.layer];
+    let mut angle = 360.0 - kp.angle;
+    if (angle - 360.0).abs() < f32::EPSILON {
+        angle = 0.0;
+    }
+    calc_descriptor(img, ptf, angle, size * 0.5, dst);
+}
+
+fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f32]) {
+    let d = DESCR_WIDTH as i64;
+    let n = DESCR_HIST_BINS;
+    let pt = [round_f32(ptf[0]) as i64, round_f32(ptf[1]) as i64];
+    let ang = ori * (std::f64::consts::PI / 180.0) as f32;
+    let (mut cos_t, mut sin_t) = (ang.cos(), ang.sin());
+    let bins_per_rad = n as f32 / 360.0;
+    let exp_scale = -1.0f32 / (d as f32 * d as f32 * 0.5);
+    let hist_width = DESCR_SCL_FCTR * scl;
+    let mut radius = round_f32(hist_width * std::f32::consts::SQRT_2 * (d + 1) as f32 * 0.5) as i64;
+    let (rows, cols) = (img.h as i64, img.w as i64);
+    radius = radius.min(((cols * cols + rows * rows) as f64).sqrt() as i64);
+    cos_t /= hist_width;
+    sin_t /= hist_width;
+    let du = DESCR_WIDTH;
+    let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_HIST_BINS + 2)];
+    let half = (d / 2) as f32;
+    for i in -radius..=radius {
+        for j in -radius..=radius {
+            let (jf, if_) = (j as f32, i as f32);
+            let c_rot = jf * cos_t - if_ * sin_t;
+            let r_rot = jf * sin_t + if_ * cos_t;
+            let mut rbin = r_rot + half - 0.5;
+            let mut cbin = c_rot + half - 0.5;
+            let (r, c) = (pt[1] + i, pt[0] + j);
+            if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32 && r > 0 && r < rows - 1 && c > 0 && c < cols - 1)
+            {
+                continue;
+            }
+            let (ru, cu) = (r as usize, c as usize);
+            let dx = img.at(cu + 1, ru) - img.at(cu - 1, ru);
+            let dy = img.at(cu, ru - 1) - img.at(cu, ru + 1);
+            let wgt = ((c_rot * c_rot + r_rot * r_rot) * exp_scale).exp();
+            let o = fast_atan2_deg(dy, dx);
+            let mag = (dx * dx + dy * dy).sqrt() * wgt;
+            let mut obin = (o - ori) * bins_per_rad;
+            let r0 = rbin.floor();
+            let c0 = cbin.floor();
+            let o0f = obin.floor();
+            rbin -= r0;
+            cbin -= c0;
+            obin -= o0f;
+            let (r0, c0) = (r0 as i64, c0 as i64);
+            let mut o0 = o0f as i64;
+            if o0 < 0 {
+                o0 += n as i64;
+            }
+            if o0 >= n as i64 {
+                o0 -= n as i64;
+            }
+            let v_r1 = mag * rbin;
+            let v_r0 = mag - v_r1;
+            let v_rc11 = v_r1 * cbin;
+            let v_rc10 = v_r1 - v_rc11;
+            let v_rc01 = v_r0 * cbin;
+            let v_rc00 = v_r0 - v_rc01;
+            let v_rco111 = v_rc11 * obin;
+            let v_rco110 = v_rc11 - v_rco111;
+            let v_rco101 = v_rc10 * obin;
+            let v_rco100 = v_rc10 - v_rco101;
+            let v_rco011 = v_rc01 * obin;
+            let v_rco010 = v_rc01 - v_rco011;
+            let v_rco001 = v_rc00 * obin;
+            let v_rco000 = v_rc00 - v_rco001;
+            let idx = (((r0 + 1) as usize * (du + 2) + (c0 + 1) as usize) * (n + 2)) + o0 as usize;
+            hist[idx] += v_rco000;
+            hist[idx + 1] += v_rco001;
+            hist[idx + (n + 2)] += v_rco010;
+            hist[idx + (n + 3)] += v_rco011;
+            hist[idx + (du + 2) * (n + 2)] += v_rco100;
+            hist[idx + (du + 2) * (n + 2) + 1] += v_rco101;
+            hist[idx + (du + 3) * (n + 2)] += v_rco110;
+            hist[idx + (du + 3) * (n + 2) + 1] += v_rco111;
+        }
+    }
+    for i in 0..du {
+        for j in 0..du {
+            let idx = ((i + 1) * (du + 2) + (j + 1)) * (n + 2);
+            hist[idx] += hist[idx + n];
+            hist[idx + 1] += hist[idx + n + 1];
+            for k in 0..n {
+                dst[(i * du + j) * n + k] = hist[idx + k];
+            }
+        }
+    }
+    let len = du * du * n;
+    let nrm2: f32 = dst[..len].iter().map(|v| v * v).sum();
+    let thr = nrm2.sqrt() * DESCR_MAG_THR;
+    let mut nrm2 = 0f32;
+    for v in dst[..len].iter_mut() {
+        *v = v.min(thr);
+        nrm2 += *v * *v;
+    }
+    let nrm = INT_DESCR_FCTR / nrm2.sqrt().max(f32::EPSILON);
+    for v in dst[..len].iter_mut() {
+        *v = (round_f32(*v * nrm)).clamp(0, 255) as f32;
+    }
+}
+
+/// Descriptors of `kps` (row-major `(N, 128)`), in fixed units of 64 keypoints.
+pub fn describe_all(pyr: &Pyramid, kps: &[CvKeypoint]) -> Vec<f32> {
+    const UNIT: usize = 64;
+    let mut out = vec![0f32; kps.len() * DESCRIPTOR_DIM];
+    let p = crate::parallel::SharedMut(out.as_mut_ptr());
+    for_each_unit(kps.len().div_ceil(UNIT), |u| {
+        let end = ((u + 1) * UNIT).min(kps.len());
+        for (i, kp) in kps.iter().enumerate().take(end).skip(u * UNIT) {
+            // SAFETY: keypoint i writes its own 128 values only.
+            let dst = unsafe { std::slice::from_raw_parts_mut(p.at(i * DESCRIPTOR_DIM), DESCRIPTOR_DIM) };
+            describe(pyr, kp, dst);
+        }
+    });
+    out
+}

@@ -1,0 +1,208 @@
+//! Image planes and the filters of OpenCV's SIFT scale space, with OpenCV's exact semantics.
+//!
+//! A [`Plane`] is a row-major `(H, W)` f32 image; pixel `(x, y)` is column `x`, row `y`, with pixel
+//! centres at integer coordinates.
+//!
+//! - Gaussian kernel (`cv::getGaussianKernel`, as `GaussianBlur(src, dst, Size(), σ, σ)` builds it
+//!   for float images): size `n = cvRound(8σ + 1) | 1`, taps `k_i ∝ exp(−(i − (n−1)/2)² / (2σ²))`
+//!   normalised to sum 1 in f64 and rounded to f32. The blur is separable (rows, then columns),
+//!   border `BORDER_REFLECT_101` (`gfedcb|abcdefgh|gfedcba`).
+//! - ×2 upsampling (`cv::resize(…, INTER_LINEAR)` on a float image): destination pixel `d` samples
+//!   the source at `(d + 0.5)/2 − 0.5`, i.e. taps `(0.25, 0.75)` / `(0.75, 0.25)`, with the
+//!   sample clamped to the first/last pixel at the borders; horizontal pass first.
+//! - ½ downsampling (`cv::resize(…, Size(W/2, H/2), INTER_NEAREST)`): destination `(x, y)` takes
+//!   source `(min(⌊x·W/⌊W/2⌋⌋, W−1), min(⌊y·H/⌊H/2⌋⌋, H−1))` (`2x` for even sizes).
+//!
+//! `cvRound` is round-half-to-even. Blurs run in fixed row bands (64 rows), one work unit each, so
+//! results do not depend on the thread count.
+
+use crate::parallel::{for_each_unit, SharedMut};
+
+/// A row-major `(h, w)` f32 image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plane {
+    pub w: usize,
+    pub h: usize,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    #[inline]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.w + x]
+    }
+    #[inline]
+    pub fn row(&self, y: usize) -> &[f32] {
+        &self.data[y * self.w..(y + 1) * self.w]
+    }
+}
+
+/// OpenCV's `cvRound` for doubles (round half to even).
+#[inline]
+pub fn cv_round(v: f64) -> i64 {
+    v.round_ties_even() as i64
+}
+
+/// OpenCV's `borderInterpolate(p, len, BORDER_REFLECT_101)`.
+#[inline]
+pub fn reflect101(mut p: isize, len: usize) -> usize {
+    let len = len as isize;
+    if len == 1 {
+        return 0;
+    }
+    while p < 0 || p >= len {
+        if p < 0 {
+            p = -p;
+        } else {
+            p = 2 * len - p - 2;
+        }
+    }
+    p as usize
+}
+
+/// The f32 Gaussian kernel OpenCV's `GaussianBlur` uses for a float image and `sigma`.
+pub fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let n = (cv_round(sigma * 4.0 * 2.0 + 1.0) | 1) as usize;
+    let scale2x = -0.125 / (sigma * sigma);
+    let half = (n - 1) / 2;
+    // Doubled coordinate x = 2i − (n − 1), as OpenCV's bit-exact kernel builder.
+    let mut values = Vec::with_capacity(half);
+    let mut sum = 0f64;
+    for i in 0..half {
+        let x = 2 * i as i64 + 1 - n as i64;
+        let t = ((x * x) as f64 * scale2x).exp();
+        values.push(t);
+        sum += t;
+    }
+    sum = sum * 2.0 + 1.0;
+    let mul = 1.0 / sum;
+    let mut k = vec![0f32; n];
+    for i in 0..half {
+        let t = (values[i] * mul) as f32;
+        k[i] = t;
+        k[n - 1 - i] = t;
+    }
+    k[half] = mul as f32;
+    k
+}
+
+const BAND: usize = 64;
+
+/// Separable Gaussian blur with OpenCV's kernel and `BORDER_REFLECT_101`.
+pub fn gaussian_blur(src: &Plane, sigma: f64) -> Plane {
+    let k = gaussian_kernel(sigma);
+    let r = k.len() / 2;
+    let (w, h) = (src.w, src.h);
+    let mut tmp = vec![0f32; w * h];
+    let bands = h.div_ceil(BAND);
+    // Row pass.
+    let tp = SharedMut(tmp.as_mut_ptr());
+    let xidx: Vec<usize> = (0..w + 2 * r).map(|i| reflect101(i as isize - r as isize, w)).collect();
+    for_each_unit(bands, |b| {
+        let mut padded = vec![0f32; w + 2 * r];
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            let row = src.row(y);
+            for (p, &i) in padded.iter_mut().zip(&xidx) {
+                *p = row[i];
+            }
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
+            let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
+            // out[x] = k_r·p[x+r] + Σ_{j=1..r} k_{r+j}·(p[x+r+j] + p[x+r−j]), accumulated over j
+            // for all x at once (vectorisable; the same operation order per pixel).
+            for (o, &v) in out.iter_mut().zip(&padded[r..r + w]) {
+                *o = k[r] * v;
+            }
+            for j in 1..=r {
+                let kj = k[r + j];
+                let (a, b) = (&padded[r + j..r + j + w], &padded[r - j..r - j + w]);
+                for ((o, &p), &q) in out.iter_mut().zip(a).zip(b) {
+                    *o += kj * (p + q);
+                }
+            }
+        }
+    });
+    // Column pass.
+    let mut dst = vec![0f32; w * h];
+    let dp = SharedMut(dst.as_mut_ptr());
+    let tmp = &tmp;
+    for_each_unit(bands, |b| {
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+            let c = &tmp[y * w..(y + 1) * w];
+            for (o, &v) in out.iter_mut().zip(c) {
+                *o = k[r] * v;
+            }
+            for j in 1..=r {
+                let up = reflect101(y as isize - j as isize, h);
+                let dn = reflect101(y as isize + j as isize, h);
+                let (a, bb) = (&tmp[up * w..(up + 1) * w], &tmp[dn * w..(dn + 1) * w]);
+                let kj = k[r + j];
+                for ((o, &p), &q) in out.iter_mut().zip(a).zip(bb) {
+                    *o += kj * (p + q);
+                }
+            }
+        }
+    });
+    Plane { w, h, data: dst }
+}
+
+/// `cv::resize(src, 2W×2H, INTER_LINEAR)` for a float image.
+pub fn upsample2_linear(src: &Plane) -> Plane {
+    let (w, h) = (src.w, src.h);
+    let (dw, dh) = (2 * w, 2 * h);
+    // Per destination index: (source index, weight of the next source sample).
+    let taps = |d: usize, len: usize| -> (usize, f32) {
+        let f = (d as f64 + 0.5) * 0.5 - 0.5;
+        let s = f.floor();
+        let frac = (f - s) as f32;
+        let s = s as isize;
+        if s < 0 {
+            (0, 0.0)
+        } else if s as usize >= len - 1 {
+            (len - 1, 0.0)
+        } else {
+            (s as usize, frac)
+        }
+    };
+    let xt: Vec<(usize, f32)> = (0..dw).map(|d| taps(d, w)).collect();
+    let mut hor = vec![0f32; dw * h];
+    for y in 0..h {
+        let row = src.row(y);
+        let out = &mut hor[y * dw..(y + 1) * dw];
+        for (o, &(s, a)) in out.iter_mut().zip(&xt) {
+            let next = if a != 0.0 { row[s + 1] } else { 0.0 };
+            *o = row[s] * (1.0 - a) + next * a;
+        }
+    }
+    let mut dst = vec![0f32; dw * dh];
+    for dy in 0..dh {
+        let (s, b) = taps(dy, h);
+        let r0 = &hor[s * dw..(s + 1) * dw];
+        let out = &mut dst[dy * dw..(dy + 1) * dw];
+        if b == 0.0 {
+            out.copy_from_slice(r0);
+        } else {
+            let r1 = &hor[(s + 1) * dw..(s + 2) * dw];
+            for ((o, &p), &q) in out.iter_mut().zip(r0).zip(r1) {
+                *o = p * (1.0 - b) + q * b;
+            }
+        }
+    }
+    Plane { w: dw, h: dh, data: dst }
+}
+
+/// `cv::resize(src, Size(W/2, H/2), INTER_NEAREST)`; `W, H ≥ 2`.
+pub fn downsample_nearest_half(src: &Plane) -> Plane {
+    let (dw, dh) = (src.w / 2, src.h / 2);
+    let fx = src.w as f64 / dw as f64;
+    let fy = src.h as f64 / dh as f64;
+    let xs: Vec<usize> = (0..dw).map(|x| ((x as f64 * fx).floor() as usize).min(src.w - 1)).collect();
+    let mut data = Vec::with_capacity(dw * dh);
+    for y in 0..dh {
+        let sy = ((y as f64 * fy).floor() as usize).min(src.h - 1);
+        let row = src.row(sy);
+        data.extend(xs.iter().map(|&x| row[x]));
+    }
+    Plane { w: dw, h: dh, data }
+}

@@ -1,0 +1,135 @@
+//! Image decoding to grey levels through the `image` crate (PNG, JPEG, PNM/PGM, TIFF).
+//!
+//! [`decode_gray_opencv`] reproduces what OpenGlue's extraction gets from
+//! `cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2GRAY)`, the 8-bit grey image the `sift-opencv`
+//! flavour is defined on:
+//! - 16-bit samples become 8-bit by keeping the high byte, `v >> 8` (OpenCV's PNG reader strips
+//!   16-bit samples this way when 8 bits are requested);
+//! - alpha is dropped;
+//! - RGB → grey with OpenCV 5's fixed-point BT.601 weights
+//!   `Y = (9798·R + 19235·G + 3735·B + 2¹⁴) >> 15` (0.299, 0.587, 0.114 in 15-bit fixed point,
+//!   rounded; fitted to cv2 5.1, exact on 200 000 random colours, and checked on a photograph by
+//!   tests/features_cli.rs —
+//!   OpenCV 4.x used 14 bits, `(4899, 9617, 1868)`, which differs by one level on ~0.1% of
+//!   pixels); grey inputs are used as they are.
+//!
+//! The result is a [`GrayImage`] of integer grey levels 0..=255 stored as f32, row-major `(H, W)`.
+//! Empty, unrecognised, truncated or corrupt files and images with more than `max_pixels` pixels
+//! (checked from the header, before decoding) are errors naming `source`.
+//!
+//! [`resize_bilinear`] resizes with OpenCV's `INTER_LINEAR` sample positions (destination pixel `d`
+//! samples the source at `(d + 0.5)·(W_src/W_dst) − 0.5`, clamped at the borders, two taps per
+//! axis, no antialiasing) in f32 and rounds to grey levels (half to even). cv2.resize on 8-bit
+//! images uses 11-bit fixed-point weights, so values can differ from it by one grey level.
+
+use std::io::Cursor;
+
+use image::{DynamicImage, ImageReader};
+
+use crate::error::{Error, Result};
+use crate::features::sift::GrayImage;
+
+/// Default pixel limit: 25 megapixels. `sift-opencv` holds OpenCV's whole pyramid (11 f32 planes
+/// of the doubled image per octave, ×4/3 over octaves), about 235 bytes per input pixel, so this
+/// default bounds its memory to about 6 GB.
+pub const DEFAULT_MAX_PIXELS: u64 = 25_000_000;
+
+fn err(source: &str, message: impl Into<String>) -> Error {
+    Error::Io { path: source.into(), message: message.into() }
+}
+
+/// Decodes `bytes` (the contents of `source`) to OpenCV's 8-bit grey levels (see the module docs).
+pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result<GrayImage> {
+    if bytes.is_empty() {
+        return Err(err(source, "empty file, expected a PNG, JPEG, PNM or TIFF image"));
+    }
+    let reader = || {
+        ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| err(source, format!("cannot read image: {e}")))
+    };
+    let r = reader()?;
+    if r.format().is_none() {
+        return Err(err(source, "unrecognised image format, expected PNG, JPEG, PNM or TIFF"));
+    }
+    let (w, h) = r.into_dimensions().map_err(|e| err(source, format!("cannot read the image header: {e}")))?;
+    let pixels = w as u64 * h as u64;
+    if pixels == 0 {
+        return Err(err(source, format!("image is {w}×{h}, expected at least 1×1 pixels")));
+    }
+    if pixels > max_pixels {
+        return Err(err(
+            source,
+            format!("image is {w}×{h} = {pixels} pixels, more than the limit of {max_pixels} (see --max-pixels)"),
+        ));
+    }
+    let mut r = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some((pixels * 16).max(1 << 20));
+    r.limits(limits);
+    let img = r.decode().map_err(|e| err(source, format!("cannot decode image (truncated or corrupt?): {e}")))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let gray = |r: u32, g: u32, b: u32| ((r * 9798 + g * 19235 + b * 3735 + 16384) >> 15) as f32;
+    let px: Vec<f32> = match &img {
+        DynamicImage::ImageLuma8(b) => b.as_raw().iter().map(|&v| v as f32).collect(),
+        DynamicImage::ImageLumaA8(b) => b.as_raw().chunks_exact(2).map(|c| c[0] as f32).collect(),
+        DynamicImage::ImageLuma16(b) => b.as_raw().iter().map(|&v| (v >> 8) as f32).collect(),
+        DynamicImage::ImageLumaA16(b) => b.as_raw().chunks_exact(2).map(|c| (c[0] >> 8) as f32).collect(),
+        DynamicImage::ImageRgb8(b) => {
+            b.as_raw().chunks_exact(3).map(|c| gray(c[0] as u32, c[1] as u32, c[2] as u32)).collect()
+        }
+        DynamicImage::ImageRgba8(b) => {
+            b.as_raw().chunks_exact(4).map(|c| gray(c[0] as u32, c[1] as u32, c[2] as u32)).collect()
+        }
+        DynamicImage::ImageRgb16(b) => b
+            .as_raw()
+            .chunks_exact(3)
+            .map(|c| gray((c[0] >> 8) as u32, (c[1] >> 8) as u32, (c[2] >> 8) as u32))
+            .collect(),
+        DynamicImage::ImageRgba16(b) => b
+            .as_raw()
+            .chunks_exact(4)
+            .map(|c| gray((c[0] >> 8) as u32, (c[1] >> 8) as u32, (c[2] >> 8) as u32))
+            .collect(),
+        other => {
+            return Err(err(
+                source,
+                format!("unsupported pixel format {:?}, expected 8- or 16-bit grey, RGB or RGBA", other.color()),
+            ))
+        }
+    };
+    Ok(GrayImage { width: w, height: h, pixels: px })
+}
+
+/// Resizes grey levels to `width × height` (see the module docs); sizes ≥ 1.
+pub fn resize_bilinear(src: &GrayImage, width: usize, height: usize) -> Result<GrayImage> {
+    src.validate("image to resize")?;
+    if width == 0 || height == 0 {
+        return Err(Error::invalid("resize target", format!("{width}×{height}, expected at least 1×1")));
+    }
+    let taps = |d: usize, dlen: usize, slen: usize| -> (usize, usize, f32) {
+        let f = (d as f64 + 0.5) * (slen as f64 / dlen as f64) - 0.5;
+        let s = f.floor();
+        let a = (f - s) as f32;
+        let s = s as i64;
+        if s < 0 {
+            (0, 0, 0.0)
+        } else if s as usize >= slen - 1 {
+            (slen - 1, slen - 1, 0.0)
+        } else {
+            (s as usize, s as usize + 1, a)
+        }
+    };
+    let xt: Vec<_> = (0..width).map(|d| taps(d, width, src.width)).collect();
+    let mut out = Vec::with_capacity(width * height);
+    for dy in 0..height {
+        let (y0, y1, b) = taps(dy, height, src.height);
+        let (r0, r1) = (&src.pixels[y0 * src.width..], &src.pixels[y1 * src.width..]);
+        for &(x0, x1, a) in &xt {
+            let top = r0[x0] * (1.0 - a) + r0[x1] * a;
+            let bot = r1[x0] * (1.0 - a) + r1[x1] * a;
+            out.push((top * (1.0 - b) + bot * b).round_ties_even().clamp(0.0, 255.0));
+        }
+    }
+    Ok(GrayImage { width, height, pixels: out })
+}
