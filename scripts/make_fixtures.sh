@@ -16,4 +16,5 @@ if [ -n "${OPENGLUE_SRC:-}" ]; then
 fi
 "$PY" scripts/make_torch_io_fixtures.py
 "$PY" scripts/make_matcher_fixtures.py "${cross[@]}"
+"$PY" scripts/make_sift_fixtures.py
 du -sh fixtures
