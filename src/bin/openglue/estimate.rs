@@ -1,11 +1,205 @@
 //! `openglue estimate`: Estimate two-view geometry from correspondences.
+//!
+//! ```text
+//! openglue estimate essential|fundamental|homography --input corr.csv
+//!     [--k0 fx,fy,cx,cy --k1 fx,fy,cx,cy] [--threshold PX] [--confidence C] [--seed S]
+//!     [--max-iterations N] --output E.json
+//! ```
+//!
+//! `corr.csv`: one correspondence `x0,y0,x1,y1` per line, pixels (x right, y down). Blank lines and
+//! one header line (the first non-blank line, when it is not numeric) are skipped; any other line
+//! that is not four finite numbers is an error naming its line number (1-based).
+//!
+//! `E.json`: `model` (the kind), `found`, `matrix` (3×3 row-major; E maps calibrated points
+//! `x̃1ᵀ E x̃0 = 0`, F pixels, H `x̃1 ∼ H x̃0`), for essential `R`, `t` (`X1 = R X0 + t`, |t| = 1) and
+//! `num_in_front`, `inliers` (one bool per correspondence), `num_inliers`, `score` (MAGSAC++,
+//! `1 / loss`), `loss`, `iterations`, and the settings used. When no model has enough support,
+//! `found` is false and `matrix` is null (exit status 0, with a note on stderr).
 
-use clap::Args;
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use openglue::geometry::linalg::Mat3;
+use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
+use openglue::geometry::solvers::Point;
 use openglue::Error;
+use serde::Serialize;
+
+use crate::common::{check_outputs, read, write_atomic};
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ModelArg {
+    Essential,
+    Fundamental,
+    Homography,
+}
 
 #[derive(Args)]
-pub struct EstimateArgs {}
+pub struct EstimateArgs {
+    /// Model to estimate.
+    #[arg(value_enum)]
+    model: ModelArg,
+    /// Correspondences, CSV lines `x0,y0,x1,y1` in pixels.
+    #[arg(long)]
+    input: PathBuf,
+    /// Intrinsics of image 0 `fx,fy,cx,cy` (required for essential).
+    #[arg(long)]
+    k0: Option<String>,
+    /// Intrinsics of image 1 `fx,fy,cx,cy` (required for essential).
+    #[arg(long)]
+    k1: Option<String>,
+    /// Maximum inlier residual τ in pixels (MAGSAC++ σ_max = τ / 3.64).
+    #[arg(long, default_value_t = 3.0)]
+    threshold: f64,
+    /// Confidence for the adaptive termination, in (0, 1).
+    #[arg(long, default_value_t = 0.999)]
+    confidence: f64,
+    /// Seed of the sampler.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Maximum number of RANSAC iterations.
+    #[arg(long, default_value_t = 10_000)]
+    max_iterations: usize,
+    /// Output JSON.
+    #[arg(long, short)]
+    output: PathBuf,
+}
 
-pub fn run(_a: EstimateArgs) -> Result<(), Error> {
-    Err(Error::Config("`openglue estimate` is not available yet".into()))
+fn parse_k(s: &str, flag: &str) -> Result<Mat3, Error> {
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    let nums: Option<Vec<f64>> = v.iter().map(|x| x.parse::<f64>().ok().filter(|f| f.is_finite())).collect();
+    match nums {
+        Some(n) if n.len() == 4 && n[0] > 0.0 && n[1] > 0.0 => Ok(magsac::intrinsics(n[0], n[1], n[2], n[3])),
+        _ => Err(Error::invalid(flag, format!("'{s}', expected fx,fy,cx,cy (four finite numbers, fx, fy > 0)"))),
+    }
+}
+
+/// Parses the correspondence CSV (see the module documentation).
+pub fn parse_csv(text: &str, src: &str) -> Result<(Vec<Point>, Vec<Point>), Error> {
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    let mut seen_first = false;
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let first = !seen_first;
+        seen_first = true;
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let nums: Vec<Option<f64>> = fields.iter().map(|f| f.parse::<f64>().ok()).collect();
+        if first && nums.iter().all(|n| n.is_none()) {
+            continue; // header
+        }
+        let bad = |why: &str| Error::format(src, format!("line {}: {why}: '{line}'", i + 1));
+        if fields.len() != 4 {
+            return Err(bad(&format!("expected 4 comma-separated values x0,y0,x1,y1, found {}", fields.len())));
+        }
+        let mut v = [0.0; 4];
+        for (k, n) in nums.iter().enumerate() {
+            match n {
+                Some(x) if x.is_finite() => v[k] = *x,
+                Some(_) => return Err(bad(&format!("value {} is not finite", k + 1))),
+                None => return Err(bad(&format!("value {} is not a number", k + 1))),
+            }
+        }
+        a.push([v[0], v[1]]);
+        b.push([v[2], v[3]]);
+    }
+    Ok((a, b))
+}
+
+#[derive(Serialize)]
+struct Output {
+    model: &'static str,
+    found: bool,
+    matrix: Option<Mat3>,
+    #[serde(rename = "R", skip_serializing_if = "Option::is_none")]
+    r: Option<Mat3>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    t: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    num_in_front: Option<usize>,
+    inliers: Vec<bool>,
+    num_inliers: usize,
+    num_correspondences: usize,
+    score: Option<f64>,
+    loss: Option<f64>,
+    iterations: usize,
+    threshold: f64,
+    confidence: f64,
+    seed: u64,
+}
+
+pub fn run(a: EstimateArgs) -> Result<(), Error> {
+    check_outputs(&[&a.input], &[&a.output])?;
+    let (kind, name) = match a.model {
+        ModelArg::Essential => (ModelKind::Essential, "essential"),
+        ModelArg::Fundamental => (ModelKind::Fundamental, "fundamental"),
+        ModelArg::Homography => (ModelKind::Homography, "homography"),
+    };
+    let ks = match (kind, &a.k0, &a.k1) {
+        (ModelKind::Essential, Some(k0), Some(k1)) => Some((parse_k(k0, "--k0")?, parse_k(k1, "--k1")?)),
+        (ModelKind::Essential, _, _) => {
+            return Err(Error::invalid("arguments", "essential estimation needs both --k0 and --k1 (fx,fy,cx,cy)"));
+        }
+        _ => None,
+    };
+    let src = a.input.display().to_string();
+    let bytes = read(&a.input)?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
+    let (x0, x1) = parse_csv(text, &src)?;
+    let m = kind.sample_size();
+    if x0.len() < m {
+        return Err(Error::invalid(&src, format!("{} correspondences, at least {m} needed for {name}", x0.len())));
+    }
+    let cfg = MagsacConfig {
+        threshold: a.threshold,
+        confidence: a.confidence,
+        seed: a.seed,
+        max_iterations: a.max_iterations,
+        ..Default::default()
+    };
+    let est = magsac::estimate(kind, &x0, &x1, ks.as_ref().map(|(p, q)| (p, q)), &cfg)?;
+    let n = x0.len();
+    let out = match &est {
+        Some(e) => Output {
+            model: name,
+            found: true,
+            matrix: Some(e.model),
+            r: e.pose.map(|p| p.0),
+            t: e.pose.map(|p| p.1),
+            num_in_front: e.pose.map(|p| p.2),
+            inliers: e.inliers.clone(),
+            num_inliers: e.num_inliers,
+            num_correspondences: n,
+            score: Some(e.score),
+            loss: Some(e.loss),
+            iterations: e.iterations,
+            threshold: a.threshold,
+            confidence: a.confidence,
+            seed: a.seed,
+        },
+        None => {
+            eprintln!("note: no {name} model with enough support was found in {src}");
+            Output {
+                model: name,
+                found: false,
+                matrix: None,
+                r: None,
+                t: None,
+                num_in_front: None,
+                inliers: vec![false; n],
+                num_inliers: 0,
+                num_correspondences: n,
+                score: None,
+                loss: None,
+                iterations: 0,
+                threshold: a.threshold,
+                confidence: a.confidence,
+                seed: a.seed,
+            }
+        }
+    };
+    let json = serde_json::to_vec_pretty(&out).map_err(|e| Error::format("<json>", e.to_string()))?;
+    write_atomic(&a.output, &json)
 }

@@ -1,0 +1,149 @@
+#!/usr/bin/env python3
+"""Relative-pose benchmark: openglue-rs `openglue estimate essential` (MAGSAC++) against
+cv2.findEssentialMat(USAC_MAGSAC) + cv2.recoverPose and poselib.estimate_relative_pose on
+synthetic scenes generated here (seeded).
+
+Scenes: 640×480 images, focal length 300–1500 px, random rotation (≤ 15°) and translation
+(baseline/depth 0.02–0.3), 3D points in a box or near-planar (depth jitter 1%), 300 matches,
+noise 0.3–1.5 px, outliers 10–70% (uniform in image 1). Pose error as OpenGlue/SuperGlue:
+max(rotation error, translation angle error taken as min(a, 180° − a)), degrees; failures = ∞.
+Reports median error, AUC@5/10/20° and the mean wall time per estimate (the Rust time includes
+process start and CSV/JSON I/O, measured as the binary's wall time).
+
+Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--bin target/release/openglue]
+       (build first: cargo build --release)
+"""
+import argparse
+import json
+import os
+import subprocess
+import tempfile
+import time
+
+import cv2
+import numpy as np
+import poselib
+
+
+def rot(rng, max_deg):
+    w = rng.normal(size=3)
+    w = w / np.linalg.norm(w) * np.deg2rad(rng.uniform(0, max_deg))
+    R, _ = cv2.Rodrigues(w)
+    return R
+
+
+def make_scene(rng, planar):
+    f = rng.uniform(300, 1500)
+    K = np.array([[f, 0, 320], [0, f, 240], [0, 0, 1.0]])
+    R = rot(rng, 15)
+    n, noise, outl = 300, rng.uniform(0.3, 1.5), rng.uniform(0.1, 0.7)
+    depth = rng.uniform(4, 8)
+    t = rng.normal(size=3)
+    t = t / np.linalg.norm(t) * depth * rng.uniform(0.02, 0.3)
+    pts = []
+    while len(pts) < n:
+        u, v = rng.uniform(0, 640), rng.uniform(0, 480)
+        z = depth * (1 + (rng.uniform(-0.01, 0.01) if planar else rng.uniform(-0.5, 1.0)))
+        X = np.array([(u - 320) / f * z, (v - 240) / f * z, z])
+        Y = R @ X + t
+        if Y[2] <= 0.1:
+            continue
+        y = K @ Y
+        y = y[:2] / y[2]
+        if not (0 <= y[0] < 640 and 0 <= y[1] < 480):
+            continue
+        pts.append([u, v, y[0], y[1]])
+    pts = np.array(pts)
+    pts += rng.normal(0, noise, size=pts.shape)
+    out = rng.uniform(size=n) < outl
+    pts[out, 2] = rng.uniform(0, 640, out.sum())
+    pts[out, 3] = rng.uniform(0, 480, out.sum())
+    return K, R, t, pts
+
+
+def pose_error(R, t, Re, te):
+    if Re is None:
+        return np.inf
+    c = np.clip((np.trace(R.T @ Re) - 1) / 2, -1, 1)
+    er = abs(np.rad2deg(np.arccos(c)))
+    ct = np.clip(np.dot(t, te) / (np.linalg.norm(t) * np.linalg.norm(te) + 1e-300), -1, 1)
+    a = abs(np.rad2deg(np.arccos(ct)))
+    return max(er, min(a, 180 - a))
+
+
+def pose_auc(errors, thresholds):
+    errors = np.sort(np.asarray(errors))
+    recall = (np.arange(len(errors)) + 1) / len(errors)
+    errors = np.r_[0.0, errors]
+    recall = np.r_[0.0, recall]
+    out = []
+    for th in thresholds:
+        i = np.searchsorted(errors, th)
+        r = np.r_[recall[:i], recall[i - 1]]
+        e = np.r_[errors[:i], th]
+        out.append(float(np.trapezoid(r, x=e) / th))
+    return out
+
+
+def run_rust(binary, K, pts, thr, tmp, seed):
+    csv = os.path.join(tmp, "c.csv")
+    js = os.path.join(tmp, "e.json")
+    np.savetxt(csv, pts, delimiter=",", fmt="%.17g")
+    k = ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    t0 = time.perf_counter()
+    p = subprocess.run([binary, "estimate", "essential", "--input", csv, "--k0", k, "--k1", k,
+                        "--threshold", str(thr), "--seed", str(seed), "--output", js], capture_output=True)
+    dt = time.perf_counter() - t0
+    if p.returncode != 0:
+        return None, None, dt
+    j = json.load(open(js))
+    if not j["found"]:
+        return None, None, dt
+    return np.array(j["R"]), np.array(j["t"]), dt
+
+
+def run_cv2(K, pts, thr):
+    t0 = time.perf_counter()
+    E, mask = cv2.findEssentialMat(pts[:, :2], pts[:, 2:], K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=thr)
+    Re = te = None
+    if E is not None and E.shape == (3, 3):
+        _, Re, te, _ = cv2.recoverPose(E, pts[:, :2], pts[:, 2:], K, mask=mask)
+        te = te[:, 0]
+    return Re, te, time.perf_counter() - t0
+
+
+def run_poselib(K, pts, thr):
+    cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    t0 = time.perf_counter()
+    pose, info = poselib.estimate_relative_pose(pts[:, :2], pts[:, 2:], cam, cam, {"max_epipolar_error": thr}, {})
+    dt = time.perf_counter() - t0
+    return pose.R, pose.t, dt
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--bin", default="target/release/openglue")
+    ap.add_argument("--threshold", type=float, default=2.0, help="pixels, for all three")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    res = {"openglue-rs": ([], []), "cv2 USAC_MAGSAC": ([], []), "poselib": ([], [])}
+    with tempfile.TemporaryDirectory() as tmp:
+        for s in range(a.scenes):
+            K, R, t, pts = make_scene(rng, planar=(s % 4 == 3))
+            for name, fn in [("openglue-rs", lambda: run_rust(a.bin, K, pts, a.threshold, tmp, s)),
+                             ("cv2 USAC_MAGSAC", lambda: run_cv2(K, pts, a.threshold)),
+                             ("poselib", lambda: run_poselib(K, pts, a.threshold))]:
+                Re, te, dt = fn()
+                res[name][0].append(pose_error(R, t, Re, te))
+                res[name][1].append(dt)
+    print(f"{a.scenes} scenes (every 4th near-planar), threshold {a.threshold} px")
+    print(f"{'method':18s} {'median err °':>12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'ms/estimate':>12s}")
+    for name, (errs, times) in res.items():
+        auc = pose_auc(errs, [5, 10, 20])
+        print(f"{name:18s} {np.median(errs):12.3f} {auc[0]:7.3f} {auc[1]:7.3f} {auc[2]:7.3f} {1000*np.mean(times):12.2f}")
+
+
+if __name__ == "__main__":
+    main()

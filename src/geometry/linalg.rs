@@ -1,0 +1,180 @@
+//! Small dense linear algebra for two-view geometry (f64).
+//!
+//! 3×3 matrices are row-major `[[f64; 3]; 3]` (`m[row][col]`). Null spaces and singular value
+//! decompositions go through faer (`faer::Mat::svd`), run sequentially (faer is built without
+//! rayon), so results are deterministic.
+
+use crate::{Error, Result};
+
+/// Row-major 3×3 matrix, `m[row][col]`.
+pub type Mat3 = [[f64; 3]; 3];
+
+pub const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
+pub fn mul(a: &Mat3, b: &Mat3) -> Mat3 {
+    let mut c = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            c[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    c
+}
+
+pub fn transpose(a: &Mat3) -> Mat3 {
+    let mut t = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            t[i][j] = a[j][i];
+        }
+    }
+    t
+}
+
+pub fn mul_vec(a: &Mat3, v: &[f64; 3]) -> [f64; 3] {
+    [
+        a[0][0] * v[0] + a[0][1] * v[1] + a[0][2] * v[2],
+        a[1][0] * v[0] + a[1][1] * v[1] + a[1][2] * v[2],
+        a[2][0] * v[0] + a[2][1] * v[1] + a[2][2] * v[2],
+    ]
+}
+
+pub fn det(a: &Mat3) -> f64 {
+    a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+}
+
+/// Inverse of a 3×3 matrix; `None` when `|det| ≤ 1e-300` or the result is not finite.
+pub fn inverse(a: &Mat3) -> Option<Mat3> {
+    let d = det(a);
+    if !d.is_finite() || d.abs() <= 1e-300 {
+        return None;
+    }
+    let mut r = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let (i1, i2) = ((j + 1) % 3, (j + 2) % 3);
+            let (j1, j2) = ((i + 1) % 3, (i + 2) % 3);
+            r[i][j] = (a[i1][j1] * a[i2][j2] - a[i1][j2] * a[i2][j1]) / d;
+        }
+    }
+    r.iter().flatten().all(|v| v.is_finite()).then_some(r)
+}
+
+/// Skew-symmetric cross-product matrix `[t]ₓ` with `[t]ₓ v = t × v`.
+pub fn skew(t: &[f64; 3]) -> Mat3 {
+    [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]
+}
+
+pub fn scale(a: &Mat3, s: f64) -> Mat3 {
+    let mut r = *a;
+    r.iter_mut().flatten().for_each(|v| *v *= s);
+    r
+}
+
+/// Frobenius norm.
+pub fn norm(a: &Mat3) -> f64 {
+    a.iter().flatten().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+/// `a / ‖a‖_F` with the sign chosen so that the entry of largest magnitude is positive (a canonical
+/// representative of a projective 3×3 matrix). `None` for a zero or non-finite matrix.
+pub fn normalize_projective(a: &Mat3) -> Option<Mat3> {
+    let n = norm(a);
+    if !n.is_finite() || n == 0.0 {
+        return None;
+    }
+    let mut big = 0.0f64;
+    for v in a.iter().flatten() {
+        if v.abs() > big.abs() {
+            big = *v;
+        }
+    }
+    Some(scale(a, big.signum() / n))
+}
+
+pub fn from_row_major(v: &[f64]) -> Mat3 {
+    [[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]]
+}
+
+pub fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+pub fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Full SVD of an `n × c` row-major matrix (`rows.len() == n`, each row of length `c`).
+/// Returns `(U (n×n), singular values (min(n,c), non-increasing), V (c×c))` as row-major vectors
+/// of rows. Fewer rows than columns are padded with zero rows (this does not change V's null space).
+pub fn svd_rows(rows: &[Vec<f64>], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
+    let n = rows.len().max(c);
+    let m = faer::Mat::<f64>::from_fn(n, c, |i, j| if i < rows.len() { rows[i][j] } else { 0.0 });
+    if !m.col_iter().all(|col| col.iter().all(|v| v.is_finite())) {
+        return Err(Error::invalid("matrix", "non-finite entry in an SVD input"));
+    }
+    let svd = m.svd().map_err(|_| Error::invalid("matrix", "SVD did not converge"))?;
+    let u = svd.U();
+    let v = svd.V();
+    let s = svd.S().column_vector();
+    let uu = (0..n).map(|i| (0..n).map(|j| u[(i, j)]).collect()).collect();
+    let vv = (0..c).map(|i| (0..c).map(|j| v[(i, j)]).collect()).collect();
+    let ss = (0..c.min(n)).map(|i| s[i]).collect();
+    Ok((uu, ss, vv))
+}
+
+/// The `k` right singular vectors of the smallest singular values of an `n × c` matrix, ordered
+/// from the smallest singular value's vector (index 0) upwards. Each has length `c` and unit norm.
+pub fn null_space(rows: &[Vec<f64>], c: usize, k: usize) -> Result<Vec<Vec<f64>>> {
+    let (_, _, v) = svd_rows(rows, c)?;
+    Ok((0..k).map(|i| (0..c).map(|r| v[r][c - 1 - i]).collect()).collect())
+}
+
+/// SVD of a 3×3 matrix: `a = U diag(s) Vᵀ`, `s` non-increasing.
+pub fn svd3(a: &Mat3) -> Result<(Mat3, [f64; 3], Mat3)> {
+    let rows: Vec<Vec<f64>> = a.iter().map(|r| r.to_vec()).collect();
+    let (u, s, v) = svd_rows(&rows, 3)?;
+    let to =
+        |m: &Vec<Vec<f64>>| [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]];
+    Ok((to(&u), [s[0], s[1], s[2]], to(&v)))
+}
+
+/// Solves the square system `a x = b` (`a` row-major `n × n`, `b` with `m` right-hand sides as
+/// `n × m` row-major) by Gaussian elimination with partial pivoting. `None` when a pivot is below
+/// `1e-14 · max|a|` (numerically singular).
+pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>> {
+    let n = a.len();
+    let amax = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !(amax.is_finite() && amax > 0.0) {
+        return None;
+    }
+    for col in 0..n {
+        let p = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[p][col].abs() <= 1e-14 * amax {
+            return None;
+        }
+        a.swap(col, p);
+        b.swap(col, p);
+        for r in 0..n {
+            if r == col {
+                continue;
+            }
+            let f = a[r][col] / a[col][col];
+            if f == 0.0 {
+                continue;
+            }
+            for k in col..n {
+                a[r][k] -= f * a[col][k];
+            }
+            for k in 0..b[r].len() {
+                b[r][k] -= f * b[col][k];
+            }
+        }
+    }
+    for r in 0..n {
+        let d = a[r][r];
+        b[r].iter_mut().for_each(|v| *v /= d);
+    }
+    b.iter().flatten().all(|v| v.is_finite()).then_some(b)
+}

@@ -1,0 +1,674 @@
+//! MAGSAC++ (Barath, Noskova, Ivashechkin, Matas, CVPR 2020): σ-consensus++ scoring and
+//! iteratively re-weighted least-squares polishing inside a RANSAC loop.
+//!
+//! # Quality function
+//! Residuals `r` are geometric distances in pixels (Sampson distance for E and F, the transfer
+//! distance `‖x1 − π(H x̃0)‖` for H). The noise σ is marginalised over `[0, σ_max]`; the residual of an
+//! inlier follows a χ distribution with `ν = 4` degrees of freedom (a correspondence is a point of
+//! ℝ⁴, as in the paper and danini/magsac). With `k` the 0.99 quantile of χ_ν (`k² = χ²_ν⁻¹(0.99)`,
+//! `k = 3.6437` for ν = 4) and the user's threshold `τ` (pixels), `σ_max = τ / k`, so that points with
+//! `r > τ = k σ_max` are outliers. With `Γ(a, x)` / `γ(a, x)` the upper / lower incomplete gamma
+//! functions (not regularised) and `C = 1 / (2^{ν/2} Γ(ν/2))`:
+//!
+//! - loss `ρ(r) = (2^{(ν+1)/2} / σ_max) · [ σ_max²/2 · γ((ν+1)/2, r²/(2σ_max²))
+//!   + r²/4 · (Γ((ν−1)/2, r²/(2σ_max²)) − Γ((ν−1)/2, k²/2)) ]` for `r ≤ τ`, and the constant
+//!   `ρ(τ) = σ_max 2^{(ν−1)/2} γ((ν+1)/2, k²/2)` for `r > τ` (ρ is continuous at τ);
+//! - IRLS weight `w(r) = C 2^{(ν−1)/2} / σ_max · (Γ((ν−1)/2, r²/(2σ_max²)) − Γ((ν−1)/2, k²/2))` for
+//!   `r ≤ τ`, else 0.
+//!
+//! The model's loss is `L = Σᵢ ρ(rᵢ)` (lower is better); its score is `1 / L`, as danini/magsac
+//! reports it. The incomplete gammas are evaluated exactly (series / continued fraction); scoring in
+//! the loop interpolates an exact 8193-entry table of ρ over `r² ∈ [0, τ²]` (error < 1e-6 · ρ(τ)).
+//!
+//! # Loop
+//! Each iteration draws a minimal sample (uniform or PROSAC, see [`super::sampler`]), solves it
+//! (5-point E, 7-point F, 4-point H), and scores every solution. When a solution beats the best so
+//! far, it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
+//! (Levenberg–Marquardt on the essential manifold for E minimising the weighted Sampson error,
+//! Sampson-weighted 8-point for F, weighted DLT for H) with the weights `w(r)` of the current model; the polished
+//! model replaces it when its loss is lower. The final best model gets `10 · irls_iterations` more steps. The iteration budget is updated adaptively,
+//! `N = ⌈log(1 − confidence) / log(1 − (I/n)^m)⌉` with `I` the number of points with `r ≤ τ`,
+//! bounded by `[min_iterations, max_iterations]`.
+//!
+//! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
+//! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
+//!
+//! # Degenerate input
+//! Mismatched lengths, non-finite coordinates, fewer than `m` correspondences, an invalid
+//! configuration or a singular K are errors. When no minimal sample yields a model, or the best
+//! model has fewer than `max(2m, min_inliers)` inliers, the result is `Ok(None)` — "no model".
+//! Everything is deterministic for a given seed.
+
+use super::linalg::{self, Mat3};
+use super::pose;
+use super::sampler::Sampler;
+use super::solvers::{self, Point};
+use crate::{Error, Result};
+
+/// Which model to estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelKind {
+    /// Essential matrix (needs `K0`, `K1`); minimal sample 5.
+    Essential,
+    /// Fundamental matrix; minimal sample 7.
+    Fundamental,
+    /// Homography; minimal sample 4.
+    Homography,
+}
+
+impl ModelKind {
+    /// Minimal sample size `m`.
+    pub fn sample_size(self) -> usize {
+        match self {
+            ModelKind::Essential => 5,
+            ModelKind::Fundamental => 7,
+            ModelKind::Homography => 4,
+        }
+    }
+}
+
+/// Settings of [`estimate`].
+#[derive(Debug, Clone)]
+pub struct MagsacConfig {
+    /// Maximum residual of an inlier τ, pixels (`σ_max = τ / k`). Default 3.0.
+    pub threshold: f64,
+    /// Confidence for the adaptive termination, in (0, 1). Default 0.999.
+    pub confidence: f64,
+    pub min_iterations: usize,
+    pub max_iterations: usize,
+    /// IRLS steps of σ-consensus++. Default 3.
+    pub irls_iterations: usize,
+    /// A model needs at least `max(2m, min_inliers)` inliers to be reported. Default 0.
+    pub min_inliers: usize,
+    pub seed: u64,
+    /// Per-correspondence confidences (higher first) switch the sampler to PROSAC.
+    pub prosac_confidence: Option<Vec<f64>>,
+}
+
+impl Default for MagsacConfig {
+    fn default() -> Self {
+        MagsacConfig {
+            threshold: 3.0,
+            confidence: 0.999,
+            min_iterations: 50,
+            max_iterations: 10_000,
+            irls_iterations: 3,
+            min_inliers: 0,
+            seed: 0,
+            prosac_confidence: None,
+        }
+    }
+}
+
+/// Result of [`estimate`].
+#[derive(Debug, Clone)]
+pub struct Estimate {
+    /// E (calibrated), F or H (pixels); unit Frobenius norm, largest entry positive.
+    pub model: Mat3,
+    /// `r ≤ τ`, per correspondence.
+    pub inliers: Vec<bool>,
+    pub num_inliers: usize,
+    /// Residual per correspondence, pixels.
+    pub residuals: Vec<f64>,
+    /// `L = Σ ρ(rᵢ)`.
+    pub loss: f64,
+    /// `1 / L`.
+    pub score: f64,
+    pub iterations: usize,
+    /// For E: `(R, t, number of inliers in front of both cameras)` by the cheirality test.
+    pub pose: Option<(Mat3, [f64; 3], usize)>,
+}
+
+// ---- incomplete gamma functions ---------------------------------------------------------------
+
+/// `ln Γ(a)` for `a > 0` (Lanczos, g = 7, 9 terms; relative error ~1e-15).
+pub fn ln_gamma(a: f64) -> f64 {
+    const G: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if a < 0.5 {
+        return (std::f64::consts::PI / (std::f64::consts::PI * a).sin()).ln() - ln_gamma(1.0 - a);
+    }
+    let a = a - 1.0;
+    let mut s = G[0];
+    for (i, g) in G.iter().enumerate().skip(1) {
+        s += g / (a + i as f64);
+    }
+    let t = a + 7.5;
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (a + 0.5) * t.ln() - t + s.ln()
+}
+
+/// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a)`, `a > 0`, `x ≥ 0`.
+pub fn gamma_p(a: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    let lg = ln_gamma(a);
+    if x < a + 1.0 {
+        let (mut ap, mut sum, mut del) = (a, 1.0 / a, 1.0 / a);
+        for _ in 0..500 {
+            ap += 1.0;
+            del *= x / ap;
+            sum += del;
+            if del.abs() < sum.abs() * 1e-17 {
+                break;
+            }
+        }
+        (sum.ln() - x + a * x.ln() - lg).exp()
+    } else {
+        1.0 - gamma_q_cf(a, x, lg)
+    }
+}
+
+fn gamma_q_cf(a: f64, x: f64, lg: f64) -> f64 {
+    // Modified Lentz continued fraction for Q(a, x).
+    let tiny = 1e-300;
+    let mut b = x + 1.0 - a;
+    let mut c = 1.0 / tiny;
+    let mut d = 1.0 / b;
+    let mut h = d;
+    for i in 1..500 {
+        let an = -(i as f64) * (i as f64 - a);
+        b += 2.0;
+        d = an * d + b;
+        if d.abs() < tiny {
+            d = tiny;
+        }
+        c = b + an / c;
+        if c.abs() < tiny {
+            c = tiny;
+        }
+        d = 1.0 / d;
+        let del = d * c;
+        h *= del;
+        if (del - 1.0).abs() < 1e-16 {
+            break;
+        }
+    }
+    (-x + a * x.ln() - lg).exp() * h
+}
+
+/// Regularised upper incomplete gamma `Q(a, x) = 1 − P(a, x)`.
+pub fn gamma_q(a: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 1.0;
+    }
+    if x < a + 1.0 {
+        1.0 - gamma_p(a, x)
+    } else {
+        gamma_q_cf(a, x, ln_gamma(a))
+    }
+}
+
+/// Upper incomplete gamma `Γ(a, x)` (not regularised).
+pub fn upper_gamma(a: f64, x: f64) -> f64 {
+    gamma_q(a, x) * ln_gamma(a).exp()
+}
+
+/// Lower incomplete gamma `γ(a, x)` (not regularised).
+pub fn lower_gamma(a: f64, x: f64) -> f64 {
+    gamma_p(a, x) * ln_gamma(a).exp()
+}
+
+/// `k` with `P(ν/2, k²/2) = q`: the q-quantile of the χ distribution with ν degrees of freedom.
+pub fn chi_quantile(nu: f64, q: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0f64, 100.0f64);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if gamma_p(nu / 2.0, mid * mid / 2.0) < q {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The MAGSAC++ loss and weight for a threshold τ (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct MagsacLoss {
+    pub nu: f64,
+    pub k: f64,
+    pub threshold: f64,
+    pub sigma_max: f64,
+    upper_k: f64,
+    outlier_loss: f64,
+    c: f64,
+    /// `ρ` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`, for [`MagsacLoss::loss_fast`].
+    lut: Vec<f64>,
+}
+
+const LUT_N: usize = 8192;
+
+impl MagsacLoss {
+    /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
+    pub fn new(threshold: f64) -> Self {
+        let nu = 4.0;
+        let k = chi_quantile(nu, 0.99);
+        let sigma_max = threshold / k;
+        let upper_k = upper_gamma((nu - 1.0) / 2.0, k * k / 2.0);
+        let outlier_loss = sigma_max * 2f64.powf((nu - 1.0) / 2.0) * lower_gamma((nu + 1.0) / 2.0, k * k / 2.0);
+        let c = 1.0 / (2f64.powf(nu / 2.0) * ln_gamma(nu / 2.0).exp());
+        let mut l = MagsacLoss { nu, k, threshold, sigma_max, upper_k, outlier_loss, c, lut: Vec::new() };
+        l.lut = (0..=LUT_N).map(|j| l.loss(threshold * (j as f64 / LUT_N as f64).sqrt())).collect();
+        l
+    }
+
+    /// `ρ(r)` by linear interpolation in `r²` of a table of 8193 exact values (absolute deviation
+    /// from [`MagsacLoss::loss`] below 1e-6 · ρ(τ)); used for scoring inside the RANSAC loop.
+    pub fn loss_fast(&self, r: f64) -> f64 {
+        if !(r <= self.threshold) {
+            return self.outlier_loss;
+        }
+        let u = (r / self.threshold).powi(2) * LUT_N as f64;
+        let j = (u as usize).min(LUT_N - 1);
+        let f = u - j as f64;
+        self.lut[j] + f * (self.lut[j + 1] - self.lut[j])
+    }
+
+    /// `ρ(r)`, `r ≥ 0` in pixels.
+    pub fn loss(&self, r: f64) -> f64 {
+        if !(r <= self.threshold) {
+            return self.outlier_loss;
+        }
+        let s2 = self.sigma_max * self.sigma_max;
+        let x = r * r / (2.0 * s2);
+        let v = s2 / 2.0 * lower_gamma((self.nu + 1.0) / 2.0, x)
+            + r * r / 4.0 * (upper_gamma((self.nu - 1.0) / 2.0, x) - self.upper_k);
+        v * 2f64.powf((self.nu + 1.0) / 2.0) / self.sigma_max
+    }
+
+    /// `w(r)`, zero beyond τ.
+    pub fn weight(&self, r: f64) -> f64 {
+        if !(r <= self.threshold) {
+            return 0.0;
+        }
+        let x = r * r / (2.0 * self.sigma_max * self.sigma_max);
+        (self.c * 2f64.powf((self.nu - 1.0) / 2.0) / self.sigma_max
+            * (upper_gamma((self.nu - 1.0) / 2.0, x) - self.upper_k))
+            .max(0.0)
+    }
+}
+
+// ---- residuals -------------------------------------------------------------------------------
+
+/// Sampson distance (pixels, not squared) of `x̃1ᵀ F x̃0 = 0`:
+/// `|x̃1ᵀFx̃0| / sqrt((Fx̃0)₁² + (Fx̃0)₂² + (Fᵀx̃1)₁² + (Fᵀx̃1)₂²)`.
+pub fn sampson(f: &Mat3, a: &Point, b: &Point) -> f64 {
+    let fa = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
+    let ftb = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
+    let num = b[0] * fa[0] + b[1] * fa[1] + fa[2];
+    let den = fa[0] * fa[0] + fa[1] * fa[1] + ftb[0] * ftb[0] + ftb[1] * ftb[1];
+    if den > 0.0 {
+        num.abs() / den.sqrt()
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// Transfer distance `‖x1 − π(H x̃0)‖` (pixels); ∞ when `H x̃0` is at infinity.
+pub fn transfer(h: &Mat3, a: &Point, b: &Point) -> f64 {
+    let v = linalg::mul_vec(h, &[a[0], a[1], 1.0]);
+    if v[2].abs() < 1e-300 {
+        return f64::INFINITY;
+    }
+    (v[0] / v[2] - b[0]).hypot(v[1] / v[2] - b[1])
+}
+
+struct Problem<'a> {
+    kind: ModelKind,
+    px0: &'a [Point],
+    px1: &'a [Point],
+    /// Calibrated coordinates for E, else the pixels.
+    c0: Vec<Point>,
+    c1: Vec<Point>,
+    loss: MagsacLoss,
+    k0i: Mat3,
+    k1i: Mat3,
+}
+
+impl Problem<'_> {
+    fn pixel_model(&self, m: &Mat3) -> Mat3 {
+        match self.kind {
+            ModelKind::Essential => linalg::mul(&linalg::mul(&linalg::transpose(&self.k1i), m), &self.k0i),
+            _ => *m,
+        }
+    }
+    fn residuals(&self, m: &Mat3, out: &mut Vec<f64>) {
+        out.clear();
+        let pm = self.pixel_model(m);
+        for i in 0..self.px0.len() {
+            let r = match self.kind {
+                ModelKind::Homography => transfer(&pm, &self.px0[i], &self.px1[i]),
+                _ => sampson(&pm, &self.px0[i], &self.px1[i]),
+            };
+            out.push(if r.is_nan() { f64::INFINITY } else { r });
+        }
+    }
+    /// `Σ ρ(rᵢ)` of `m`, or `None` as soon as the partial sum reaches `bound`.
+    fn bounded_loss(&self, m: &Mat3, bound: f64) -> Option<f64> {
+        let pm = self.pixel_model(m);
+        let mut l = 0.0;
+        for i in 0..self.px0.len() {
+            let r = match self.kind {
+                ModelKind::Homography => transfer(&pm, &self.px0[i], &self.px1[i]),
+                _ => sampson(&pm, &self.px0[i], &self.px1[i]),
+            };
+            l += self.loss.loss_fast(if r.is_nan() { f64::INFINITY } else { r });
+            if l >= bound {
+                return None;
+            }
+        }
+        Some(l)
+    }
+
+    fn minimal(&self, idx: &[usize]) -> Vec<Mat3> {
+        let a: Vec<Point> = idx.iter().map(|&i| self.c0[i]).collect();
+        let b: Vec<Point> = idx.iter().map(|&i| self.c1[i]).collect();
+        let r = match self.kind {
+            // Cheirality on the sample: a solution whose best (R, t) does not put all 5 points in
+            // front of both cameras is not a physical pose (this also removes the twin solutions
+            // of near-planar scenes).
+            ModelKind::Essential => solvers::essential_5pt(&a, &b).map(|v| {
+                v.into_iter()
+                    .filter(|e| pose::recover_pose(e, &a, &b, None).is_ok_and(|(_, _, nf)| nf == a.len()))
+                    .collect()
+            }),
+            ModelKind::Fundamental => solvers::fundamental_7pt(&a, &b),
+            ModelKind::Homography => solvers::homography_dlt(&a, &b, None),
+        };
+        r.unwrap_or_default()
+    }
+    /// Levenberg–Marquardt refinement of an essential matrix on the manifold, minimising
+    /// `Σ wᵢ sᵢ²` with `sᵢ` the signed Sampson distance in pixels. Parameters: a rotation update
+    /// `R ← exp([ω]ₓ) R` and a tangent step of the unit translation; numeric central-difference
+    /// Jacobian; 10 iterations at most.
+    fn refine_essential(&self, cur: &Mat3, w: &[f64]) -> Option<Mat3> {
+        let idx: Vec<usize> = (0..w.len()).filter(|&i| w[i] > 0.0).collect();
+        if idx.len() < 6 {
+            return None;
+        }
+        let mask: Vec<bool> = w.iter().map(|v| *v > 0.0).collect();
+        let (r0, t0, _) = pose::recover_pose(cur, &self.c0, &self.c1, Some(&mask)).ok()?;
+        let resid = |r: &Mat3, t: &[f64; 3], out: &mut Vec<f64>| {
+            out.clear();
+            let f = self.pixel_model(&pose::essential_from_rt(r, t));
+            let ft = linalg::transpose(&f);
+            for &i in &idx {
+                let (a, b) = (&self.px0[i], &self.px1[i]);
+                let fa = linalg::mul_vec(&f, &[a[0], a[1], 1.0]);
+                let fb = linalg::mul_vec(&ft, &[b[0], b[1], 1.0]);
+                let num = b[0] * fa[0] + b[1] * fa[1] + fa[2];
+                let den = (fa[0] * fa[0] + fa[1] * fa[1] + fb[0] * fb[0] + fb[1] * fb[1]).sqrt();
+                out.push(if den > 0.0 { w[i].sqrt() * num / den } else { 0.0 });
+            }
+        };
+        let apply = |r: &Mat3, t: &[f64; 3], d: &[f64; 5]| {
+            // tangent basis of the unit sphere at t
+            let helper = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+            let b1 = linalg::cross(t, &helper);
+            let n1 = linalg::dot(&b1, &b1).sqrt();
+            let b1 = [b1[0] / n1, b1[1] / n1, b1[2] / n1];
+            let b2 = linalg::cross(t, &b1);
+            let nt = [
+                t[0] + d[3] * b1[0] + d[4] * b2[0],
+                t[1] + d[3] * b1[1] + d[4] * b2[1],
+                t[2] + d[3] * b1[2] + d[4] * b2[2],
+            ];
+            let n = linalg::dot(&nt, &nt).sqrt();
+            (linalg::mul(&pose::rotation_exp(&[d[0], d[1], d[2]]), r), [nt[0] / n, nt[1] / n, nt[2] / n])
+        };
+        let (mut r, mut t) = (r0, t0);
+        let mut res = Vec::new();
+        resid(&r, &t, &mut res);
+        let mut cost: f64 = res.iter().map(|v| v * v).sum();
+        let mut lambda = 1e-3;
+        let (mut rp, mut rm) = (Vec::new(), Vec::new());
+        for _ in 0..10 {
+            let h = 1e-6;
+            let mut jac = vec![vec![0.0; 5]; res.len()];
+            for p in 0..5 {
+                let mut d = [0.0; 5];
+                d[p] = h;
+                let (ra, ta) = apply(&r, &t, &d);
+                resid(&ra, &ta, &mut rp);
+                d[p] = -h;
+                let (rb, tb) = apply(&r, &t, &d);
+                resid(&rb, &tb, &mut rm);
+                for i in 0..res.len() {
+                    jac[i][p] = (rp[i] - rm[i]) / (2.0 * h);
+                }
+            }
+            let mut jtj = vec![vec![0.0; 5]; 5];
+            let mut jtr = vec![vec![0.0]; 5];
+            for i in 0..res.len() {
+                for a in 0..5 {
+                    jtr[a][0] -= jac[i][a] * res[i];
+                    for b in 0..5 {
+                        jtj[a][b] += jac[i][a] * jac[i][b];
+                    }
+                }
+            }
+            let mut improved = false;
+            for _ in 0..6 {
+                let mut m = jtj.clone();
+                for a in 0..5 {
+                    m[a][a] += lambda * jtj[a][a].max(1e-12);
+                }
+                let Some(step) = linalg::solve(m, jtr.clone()) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let d = [step[0][0], step[1][0], step[2][0], step[3][0], step[4][0]];
+                let (rn, tn) = apply(&r, &t, &d);
+                resid(&rn, &tn, &mut rp);
+                let c: f64 = rp.iter().map(|v| v * v).sum();
+                if c < cost {
+                    (r, t, cost) = (rn, tn, c);
+                    std::mem::swap(&mut res, &mut rp);
+                    lambda = (lambda * 0.1).max(1e-9);
+                    improved = true;
+                    break;
+                }
+                lambda *= 10.0;
+            }
+            if !improved {
+                break;
+            }
+        }
+        linalg::normalize_projective(&pose::essential_from_rt(&r, &t))
+    }
+
+    /// Weighted least squares from the MAGSAC++ weights `w` of the current model `cur`. For E and F
+    /// the algebraic residual is divided by the Sampson denominator of `cur` (pixels), so the fit
+    /// minimises `Σ wᵢ · sampsonᵢ²` to first order (for E the calibrated algebraic residual equals
+    /// the pixel one of `F = K1⁻ᵀ E K0⁻¹`).
+    fn weighted(&self, cur: &Mat3, w: &[f64]) -> Option<Mat3> {
+        if self.kind == ModelKind::Essential {
+            return self.refine_essential(cur, w);
+        }
+        let mut w = w.to_vec();
+        if self.kind != ModelKind::Homography {
+            let f = self.pixel_model(cur);
+            let ft = linalg::transpose(&f);
+            for i in 0..w.len() {
+                if w[i] > 0.0 {
+                    let (a, b) = (&self.px0[i], &self.px1[i]);
+                    let fa = linalg::mul_vec(&f, &[a[0], a[1], 1.0]);
+                    let fb = linalg::mul_vec(&ft, &[b[0], b[1], 1.0]);
+                    let den = fa[0] * fa[0] + fa[1] * fa[1] + fb[0] * fb[0] + fb[1] * fb[1];
+                    w[i] = if den > 0.0 && den.is_finite() { w[i] / den } else { 0.0 };
+                }
+            }
+            let mx = w.iter().fold(0.0f64, |m, v| m.max(*v));
+            if mx > 0.0 {
+                w.iter_mut().for_each(|v| *v /= mx);
+            }
+        }
+        let idx: Vec<usize> = (0..w.len()).filter(|&i| w[i] > 0.0).collect();
+        let a: Vec<Point> = idx.iter().map(|&i| self.c0[i]).collect();
+        let b: Vec<Point> = idx.iter().map(|&i| self.c1[i]).collect();
+        let ww: Vec<f64> = idx.iter().map(|&i| w[i]).collect();
+        let r = match self.kind {
+            ModelKind::Essential if idx.len() >= 8 => solvers::essential_linear(&a, &b, Some(&ww)),
+            ModelKind::Fundamental if idx.len() >= 8 => solvers::fundamental_8pt(&a, &b, Some(&ww)),
+            ModelKind::Homography if idx.len() >= 4 => solvers::homography_dlt(&a, &b, Some(&ww)),
+            _ => return None,
+        };
+        r.ok().and_then(|v| v.into_iter().next())
+    }
+}
+
+/// σ-consensus++: up to `iters` IRLS steps from `model` (loss `l`, residuals `res`); a step is kept
+/// only while it lowers the MAGSAC++ loss.
+fn polish(prob: &Problem<'_>, model: Mat3, l: f64, mut res: Vec<f64>, iters: usize) -> (Mat3, f64) {
+    let loss = &prob.loss;
+    let (mut cur, mut cur_l) = (model, l);
+    for _ in 0..iters {
+        let w: Vec<f64> = res.iter().map(|&r| loss.weight(r)).collect();
+        let Some(p) = prob.weighted(&cur, &w) else { break };
+        let mut pres = Vec::with_capacity(res.len());
+        prob.residuals(&p, &mut pres);
+        let pl: f64 = pres.iter().map(|&r| loss.loss_fast(r)).sum();
+        if pl < cur_l {
+            cur = p;
+            cur_l = pl;
+            res = pres;
+        } else {
+            break;
+        }
+    }
+    (cur, cur_l)
+}
+
+/// Calibration matrix `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
+pub fn intrinsics(fx: f64, fy: f64, cx: f64, cy: f64) -> Mat3 {
+    [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+}
+
+/// Robustly estimates `kind` from pixel correspondences `x0[i] ↔ x1[i]` (`[x, y]`, pixels) with
+/// MAGSAC++. `k` = `(K0, K1)` is required for [`ModelKind::Essential`] and ignored otherwise.
+/// Returns `Ok(None)` when no model with enough support exists (see the module documentation).
+pub fn estimate(
+    kind: ModelKind,
+    x0: &[Point],
+    x1: &[Point],
+    k: Option<(&Mat3, &Mat3)>,
+    cfg: &MagsacConfig,
+) -> Result<Option<Estimate>> {
+    let what = "MAGSAC++ input";
+    let m = kind.sample_size();
+    if x0.len() != x1.len() {
+        return Err(Error::mismatch(what, format!("{} points in image 0 but {} in image 1", x0.len(), x1.len())));
+    }
+    if x0.len() < m {
+        return Err(Error::invalid(
+            what,
+            format!("{} correspondences given, at least {m} needed for {kind:?}", x0.len()),
+        ));
+    }
+    if let Some(i) = (0..x0.len()).find(|&i| !(x0[i].iter().chain(&x1[i]).all(|v| v.is_finite()))) {
+        return Err(Error::invalid(what, format!("correspondence {i} has a non-finite coordinate")));
+    }
+    if !(cfg.threshold > 0.0 && cfg.threshold.is_finite()) {
+        return Err(Error::invalid("threshold", format!("{} px, expected a finite value > 0", cfg.threshold)));
+    }
+    if !(cfg.confidence > 0.0 && cfg.confidence < 1.0) {
+        return Err(Error::invalid("confidence", format!("{}, expected a value in (0, 1)", cfg.confidence)));
+    }
+    if cfg.max_iterations == 0 {
+        return Err(Error::invalid("max_iterations", "0, expected ≥ 1"));
+    }
+    if let Some(c) = &cfg.prosac_confidence {
+        if c.len() != x0.len() {
+            return Err(Error::mismatch(
+                "PROSAC confidences",
+                format!("{} values for {} correspondences", c.len(), x0.len()),
+            ));
+        }
+    }
+    let (k0, k1) = match (kind, k) {
+        (ModelKind::Essential, None) => {
+            return Err(Error::invalid("essential estimation", "intrinsics K0 and K1 are required"));
+        }
+        (_, Some((a, b))) => (*a, *b),
+        (_, None) => (linalg::IDENTITY, linalg::IDENTITY),
+    };
+    let (Some(k0i), Some(k1i)) = (linalg::inverse(&k0), linalg::inverse(&k1)) else {
+        return Err(Error::invalid("intrinsics", "K0 or K1 is singular or non-finite"));
+    };
+    let norm = |ki: &Mat3, p: &Point| {
+        let v = linalg::mul_vec(ki, &[p[0], p[1], 1.0]);
+        [v[0] / v[2], v[1] / v[2]]
+    };
+    let (c0, c1) = if kind == ModelKind::Essential {
+        (x0.iter().map(|p| norm(&k0i, p)).collect(), x1.iter().map(|p| norm(&k1i, p)).collect())
+    } else {
+        (x0.to_vec(), x1.to_vec())
+    };
+    let prob = Problem { kind, px0: x0, px1: x1, c0, c1, loss: MagsacLoss::new(cfg.threshold), k0i, k1i };
+    let n = x0.len();
+    let mut sampler = match &cfg.prosac_confidence {
+        Some(c) => Sampler::prosac(c, m, cfg.seed),
+        None => Sampler::uniform(n, cfg.seed),
+    };
+    let count = |res: &[f64]| res.iter().filter(|&&r| r <= cfg.threshold).count();
+
+    let mut best: Option<(Mat3, f64)> = None;
+    let mut res = Vec::with_capacity(n);
+    let mut sample = Vec::with_capacity(m);
+    let mut budget = cfg.max_iterations;
+    let mut it = 0usize;
+    while it < budget.max(cfg.min_iterations.min(cfg.max_iterations)) {
+        it += 1;
+        sampler.sample(m, &mut sample);
+        for model in prob.minimal(&sample) {
+            // Score with early exit once the loss cannot beat the best so far.
+            let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
+            let Some(l) = prob.bounded_loss(&model, bound) else { continue };
+            prob.residuals(&model, &mut res);
+            let (cur, cur_l) = polish(&prob, model, l, res.clone(), cfg.irls_iterations);
+            prob.residuals(&cur, &mut res);
+            let inl = count(&res);
+            best = Some((cur, cur_l));
+            let ratio = inl as f64 / n as f64;
+            let needed = if ratio >= 1.0 {
+                0.0
+            } else {
+                let denom = (1.0 - ratio.powi(m as i32)).ln();
+                if denom < 0.0 {
+                    ((1.0 - cfg.confidence).ln() / denom).ceil()
+                } else {
+                    f64::INFINITY
+                }
+            };
+            if needed.is_finite() && needed < budget as f64 {
+                budget = needed as usize;
+            }
+        }
+    }
+    let Some((model, l)) = best else { return Ok(None) };
+    prob.residuals(&model, &mut res);
+    // Final σ-consensus++ with more IRLS steps.
+    let (model, l) = polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1));
+    prob.residuals(&model, &mut res);
+    let inliers: Vec<bool> = res.iter().map(|&r| r <= cfg.threshold).collect();
+    let num_inliers = inliers.iter().filter(|v| **v).count();
+    if num_inliers < (2 * m).max(cfg.min_inliers) {
+        return Ok(None);
+    }
+    let pose = if kind == ModelKind::Essential {
+        Some(pose::recover_pose(&model, &prob.c0, &prob.c1, Some(&inliers))?)
+    } else {
+        None
+    };
+    Ok(Some(Estimate { model, inliers, num_inliers, residuals: res, loss: l, score: 1.0 / l, iterations: it, pose }))
+}

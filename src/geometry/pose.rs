@@ -1,0 +1,88 @@
+//! Relative pose: E ↔ (R, t), triangulation and the cheirality test.
+//!
+//! Convention: a 3D point in camera 0's frame `X0` is `X1 = R X0 + t` in camera 1's frame; the
+//! essential matrix is `E = [t]ₓ R`, so calibrated points satisfy `x̃1ᵀ E x̃0 = 0`. `t` is returned
+//! with unit norm (the scale is not observable).
+
+use super::linalg::{self, Mat3};
+use super::solvers::Point;
+use crate::{Error, Result};
+
+/// `E = [t]ₓ R` (not normalised).
+pub fn essential_from_rt(r: &Mat3, t: &[f64; 3]) -> Mat3 {
+    linalg::mul(&linalg::skew(t), r)
+}
+
+/// Depths `(d0, d1)` of the least-squares triangulation of `d1 x̃1 = d0 R x̃0 + t` (midpoint-style
+/// solution of the 3×2 system `[R x̃0, −x̃1] [d0, d1]ᵀ = −t`). `None` for parallel rays.
+pub fn triangulate_depths(r: &Mat3, t: &[f64; 3], p0: &Point, p1: &Point) -> Option<(f64, f64)> {
+    let a = linalg::mul_vec(r, &[p0[0], p0[1], 1.0]);
+    let b = [-p1[0], -p1[1], -1.0];
+    let (aa, ab, bb) = (linalg::dot(&a, &a), linalg::dot(&a, &b), linalg::dot(&b, &b));
+    let (at, bt) = (-linalg::dot(&a, t), -linalg::dot(&b, t));
+    let det = aa * bb - ab * ab;
+    if !(det.abs() > 1e-12 * aa * bb) {
+        return None;
+    }
+    Some(((at * bb - ab * bt) / det, (aa * bt - ab * at) / det))
+}
+
+/// The four `(R, t)` candidates of an essential matrix: `E = U diag(1,1,0) Vᵀ` with
+/// `det U = det V = 1`, `R ∈ {U W Vᵀ, U Wᵀ Vᵀ}`, `t = ±u₃`, `W = [[0,−1,0],[1,0,0],[0,0,1]]`.
+pub fn decompose_essential(e: &Mat3) -> Result<[(Mat3, [f64; 3]); 4]> {
+    if !e.iter().flatten().all(|v| v.is_finite()) {
+        return Err(Error::invalid("essential matrix", "non-finite entry"));
+    }
+    let (mut u, _, mut v) = linalg::svd3(e)?;
+    if linalg::det(&u) < 0.0 {
+        u.iter_mut().for_each(|r| r[2] = -r[2]);
+    }
+    if linalg::det(&v) < 0.0 {
+        v.iter_mut().for_each(|r| r[2] = -r[2]);
+    }
+    let w = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
+    let vt = linalg::transpose(&v);
+    let r1 = linalg::mul(&linalg::mul(&u, &w), &vt);
+    let r2 = linalg::mul(&linalg::mul(&u, &linalg::transpose(&w)), &vt);
+    let t = [u[0][2], u[1][2], u[2][2]];
+    let tn = [-t[0], -t[1], -t[2]];
+    Ok([(r1, t), (r1, tn), (r2, t), (r2, tn)])
+}
+
+/// Recovers `(R, t, n_front)` from `E` by the cheirality test: of the four decompositions the one
+/// with the most correspondences (calibrated coordinates) triangulating in front of both cameras
+/// (`d0 > 0`, `d1 > 0`), over the correspondences with `mask[i]` true (all when `None`).
+/// Ties keep the first candidate in the order of [`decompose_essential`].
+pub fn recover_pose(e: &Mat3, x0: &[Point], x1: &[Point], mask: Option<&[bool]>) -> Result<(Mat3, [f64; 3], usize)> {
+    if x0.len() != x1.len() || mask.is_some_and(|m| m.len() != x0.len()) {
+        return Err(Error::mismatch("recover_pose", "point and mask lengths differ"));
+    }
+    let cands = decompose_essential(e)?;
+    let mut best = (cands[0].0, cands[0].1, 0usize);
+    for (k, (r, t)) in cands.iter().enumerate() {
+        let n = (0..x0.len())
+            .filter(|&i| mask.is_none_or(|m| m[i]))
+            .filter(|&i| matches!(triangulate_depths(r, t, &x0[i], &x1[i]), Some((d0, d1)) if d0 > 0.0 && d1 > 0.0))
+            .count();
+        if k == 0 || n > best.2 {
+            best = (*r, *t, n);
+        }
+    }
+    Ok(best)
+}
+
+/// Rotation matrix `exp([ω]ₓ)` (Rodrigues), `ω` an axis-angle vector in radians.
+pub fn rotation_exp(w: &[f64; 3]) -> Mat3 {
+    let a = linalg::dot(w, w).sqrt();
+    let k = linalg::skew(w);
+    let k2 = linalg::mul(&k, &k);
+    let (s, c) =
+        if a < 1e-8 { (1.0 - a * a / 6.0, 0.5 - a * a / 24.0) } else { (a.sin() / a, (1.0 - a.cos()) / (a * a)) };
+    let mut r = linalg::IDENTITY;
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i][j] += s * k[i][j] + c * k2[i][j];
+        }
+    }
+    r
+}

@@ -1,0 +1,232 @@
+//! MAGSAC++ on synthetic scenes: accuracy, determinism, degenerate input.
+
+use openglue::geometry::linalg::{self, Mat3};
+use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
+use openglue::geometry::solvers::Point;
+use openglue::nn::weights::random::SplitMix64;
+
+fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
+    let axis = [rng.normal(), rng.normal(), rng.normal()];
+    let n = linalg::dot(&axis, &axis).sqrt();
+    let a = rng.range(-max_angle, max_angle);
+    let k = linalg::skew(&[axis[0] / n, axis[1] / n, axis[2] / n]);
+    let k2 = linalg::mul(&k, &k);
+    let mut r = linalg::IDENTITY;
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i][j] += a.sin() * k[i][j] + (1.0 - a.cos()) * k2[i][j];
+        }
+    }
+    r
+}
+
+struct Scene {
+    r: Mat3,
+    t: [f64; 3],
+    k: Mat3,
+    x0: Vec<Point>,
+    x1: Vec<Point>,
+    inlier: Vec<bool>,
+}
+
+fn scene(seed: u64, n: usize, outlier_ratio: f64, noise: f64) -> Scene {
+    let mut rng = SplitMix64(seed);
+    let r = rotation(&mut rng, 0.3);
+    let t = [rng.range(0.6, 1.0), rng.range(-0.3, 0.3), rng.range(-0.2, 0.2)];
+    let k = magsac::intrinsics(800.0, 800.0, 320.0, 240.0);
+    let (mut x0, mut x1, mut inl) = (vec![], vec![], vec![]);
+    while x0.len() < n {
+        let p = [rng.range(-2.0, 2.0), rng.range(-1.5, 1.5), rng.range(4.0, 10.0)];
+        let q = linalg::mul_vec(&r, &p);
+        let q = [q[0] + t[0], q[1] + t[1], q[2] + t[2]];
+        if q[2] < 1.0 {
+            continue;
+        }
+        let a =
+            [800.0 * p[0] / p[2] + 320.0 + noise * rng.normal(), 800.0 * p[1] / p[2] + 240.0 + noise * rng.normal()];
+        let mut b =
+            [800.0 * q[0] / q[2] + 320.0 + noise * rng.normal(), 800.0 * q[1] / q[2] + 240.0 + noise * rng.normal()];
+        let out = rng.uniform() < outlier_ratio;
+        if out {
+            b = [rng.range(0.0, 640.0), rng.range(0.0, 480.0)];
+        }
+        x0.push(a);
+        x1.push(b);
+        inl.push(!out);
+    }
+    Scene { r, t, k, x0, x1, inlier: inl }
+}
+
+fn angle_deg(r: &Mat3, s: &Mat3) -> f64 {
+    let d = linalg::mul(&linalg::transpose(r), s);
+    (((d[0][0] + d[1][1] + d[2][2]) - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+#[test]
+fn incomplete_gamma_values() {
+    // Constants of danini/magsac for k = 3.64, ν = 4.
+    let x = 3.64f64 * 3.64 / 2.0;
+    assert!((magsac::upper_gamma(1.5, x) - 0.0036572608340910764).abs() < 1e-12);
+    assert!((magsac::lower_gamma(2.5, x) - 1.3012265540498875).abs() < 1e-12);
+    assert!((magsac::chi_quantile(4.0, 0.99).powi(2) - 13.276704135987622).abs() < 1e-9);
+    assert!((magsac::gamma_p(1.0, 2.0) - (1.0 - (-2.0f64).exp())).abs() < 1e-14);
+    // loss is continuous at τ and increasing
+    let l = magsac::MagsacLoss::new(2.0);
+    assert!((l.loss(2.0) - l.loss(2.0 + 1e-9)).abs() < 1e-6);
+    assert!(l.loss(0.5) < l.loss(1.0) && l.loss(1.0) < l.loss(1.9));
+    assert!(l.weight(0.1) > l.weight(1.0) && l.weight(2.5) == 0.0);
+}
+
+#[test]
+fn essential_with_outliers() {
+    for (seed, ratio) in [(1u64, 0.1), (2, 0.4), (3, 0.6)] {
+        let s = scene(seed, 300, ratio, 0.5);
+        let cfg = MagsacConfig { seed: 7, threshold: 2.0, ..Default::default() };
+        let est = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &cfg).unwrap().unwrap();
+        let (r, t, _) = est.pose.unwrap();
+        let tn = linalg::dot(&s.t, &s.t).sqrt();
+        let tc = (linalg::dot(&t, &s.t) / tn).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(angle_deg(&r, &s.r) < 1.0, "rotation error {}", angle_deg(&r, &s.r));
+        assert!(tc < 5.0, "translation error {tc}");
+        let correct = est.inliers.iter().zip(&s.inlier).filter(|(a, b)| **a && **b).count();
+        assert!(correct as f64 > 0.9 * s.inlier.iter().filter(|v| **v).count() as f64);
+        // deterministic
+        let again = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &cfg).unwrap().unwrap();
+        assert_eq!(again.model, est.model);
+        assert_eq!(again.inliers, est.inliers);
+        // PROSAC with the true labels as confidences
+        let conf: Vec<f64> =
+            s.inlier.iter().enumerate().map(|(i, v)| if *v { 1.0 } else { 0.0 } + i as f64 * 1e-6).collect();
+        let pcfg = MagsacConfig { prosac_confidence: Some(conf), ..cfg.clone() };
+        let p = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &pcfg).unwrap().unwrap();
+        assert!(angle_deg(&p.pose.unwrap().0, &s.r) < 1.0);
+    }
+}
+
+#[test]
+fn fundamental_and_homography() {
+    let s = scene(11, 300, 0.3, 0.5);
+    let cfg = MagsacConfig { seed: 3, threshold: 2.0, ..Default::default() };
+    let est = magsac::estimate(ModelKind::Fundamental, &s.x0, &s.x1, None, &cfg).unwrap().unwrap();
+    let inl_true = s.inlier.iter().filter(|v| **v).count();
+    let correct = est.inliers.iter().zip(&s.inlier).filter(|(a, b)| **a && **b).count();
+    assert!(correct as f64 > 0.9 * inl_true as f64, "{correct} of {inl_true}");
+    // Homography: a plane seen by two cameras.
+    let mut rng = SplitMix64(5);
+    let h: Mat3 = [[1.1, 0.05, 20.0], [-0.03, 0.95, -10.0], [1e-4, -5e-5, 1.0]];
+    let mut x0 = vec![];
+    let mut x1 = vec![];
+    let mut lab = vec![];
+    for i in 0..200 {
+        let a = [rng.range(0.0, 640.0), rng.range(0.0, 480.0)];
+        let v = linalg::mul_vec(&h, &[a[0], a[1], 1.0]);
+        let mut b = [v[0] / v[2] + 0.5 * rng.normal(), v[1] / v[2] + 0.5 * rng.normal()];
+        if i % 3 == 0 {
+            b = [rng.range(0.0, 640.0), rng.range(0.0, 480.0)];
+        }
+        x0.push(a);
+        x1.push(b);
+        lab.push(i % 3 != 0);
+    }
+    let est = magsac::estimate(ModelKind::Homography, &x0, &x1, None, &cfg).unwrap().unwrap();
+    let correct = est.inliers.iter().zip(&lab).filter(|(a, b)| **a && **b).count();
+    assert!(correct > 120, "{correct}");
+    for i in 0..200 {
+        if lab[i] {
+            let v = linalg::mul_vec(&h, &[x0[i][0], x0[i][1], 1.0]);
+            assert!(magsac::transfer(&est.model, &x0[i], &[v[0] / v[2], v[1] / v[2]]) < 1.0);
+        }
+    }
+}
+
+#[test]
+fn degenerate_inputs() {
+    let k = magsac::intrinsics(800.0, 800.0, 320.0, 240.0);
+    let cfg = MagsacConfig::default();
+    let s = scene(4, 50, 0.0, 0.0);
+    // missing K
+    assert!(magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, None, &cfg).is_err());
+    // too few
+    assert!(magsac::estimate(ModelKind::Essential, &s.x0[..4], &s.x1[..4], Some((&k, &k)), &cfg).is_err());
+    assert!(magsac::estimate(ModelKind::Fundamental, &s.x0[..6], &s.x1[..6], None, &cfg).is_err());
+    // NaN / inf
+    let mut bad = s.x0.clone();
+    bad[7][1] = f64::NAN;
+    assert!(magsac::estimate(ModelKind::Fundamental, &bad, &s.x1, None, &cfg).is_err());
+    bad[7][1] = f64::INFINITY;
+    assert!(magsac::estimate(ModelKind::Homography, &bad, &s.x1, None, &cfg).is_err());
+    // mismatched lengths, bad config
+    assert!(magsac::estimate(ModelKind::Homography, &s.x0, &s.x1[..10], None, &cfg).is_err());
+    let c2 = MagsacConfig { threshold: -1.0, ..Default::default() };
+    assert!(magsac::estimate(ModelKind::Homography, &s.x0, &s.x1, None, &c2).is_err());
+    let c3 = MagsacConfig { confidence: 1.0, ..Default::default() };
+    assert!(magsac::estimate(ModelKind::Homography, &s.x0, &s.x1, None, &c3).is_err());
+    // duplicates: all points identical → no model
+    let dup: Vec<Point> = vec![[100.0, 100.0]; 30];
+    for kind in [ModelKind::Essential, ModelKind::Fundamental, ModelKind::Homography] {
+        assert!(magsac::estimate(kind, &dup, &dup, Some((&k, &k)), &cfg).unwrap().is_none(), "{kind:?}");
+    }
+    // collinear points: no homography
+    let line: Vec<Point> = (0..30).map(|i| [10.0 * i as f64, 5.0 * i as f64 + 3.0]).collect();
+    let line1: Vec<Point> = (0..30).map(|i| [7.0 * i as f64 + 1.0, 2.0 * i as f64]).collect();
+    assert!(magsac::estimate(ModelKind::Homography, &line, &line1, None, &cfg).unwrap().is_none());
+    // all outliers: independent random points → no model
+    let mut rng = SplitMix64(9);
+    let ra: Vec<Point> = (0..100).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
+    let rb: Vec<Point> = (0..100).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
+    let c1 = MagsacConfig { threshold: 1.0, ..Default::default() };
+    assert!(magsac::estimate(ModelKind::Homography, &ra, &rb, None, &c1).unwrap().is_none());
+}
+
+#[test]
+fn loss_table_matches_exact_loss() {
+    for tau in [0.5, 2.0, 7.0] {
+        let l = magsac::MagsacLoss::new(tau);
+        for i in 0..=1000 {
+            let r = tau * 1.2 * i as f64 / 1000.0;
+            let (a, b) = (l.loss(r), l.loss_fast(r));
+            assert!((a - b).abs() <= 1e-6 * l.loss(tau), "τ {tau} r {r}: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn samplers_are_valid_and_reproducible() {
+    use openglue::geometry::sampler::Sampler;
+    let conf: Vec<f64> = (0..50).map(|i| ((i * 37) % 50) as f64).collect();
+    let mut p = Sampler::prosac(&conf, 5, 1);
+    let mut q = Sampler::prosac(&conf, 5, 1);
+    let mut u = Sampler::uniform(50, 1);
+    let (mut a, mut b, mut c) = (vec![], vec![], vec![]);
+    // The first PROSAC sample is the 5 most confident correspondences.
+    p.sample(5, &mut a);
+    q.sample(5, &mut b);
+    let mut top: Vec<usize> = a.clone();
+    top.sort();
+    let mut want: Vec<usize> = (0..50).filter(|&i| conf[i] >= 45.0).collect();
+    want.sort();
+    assert_eq!(top, want);
+    let mut max_rank = 0;
+    for it in 0..3000 {
+        p.sample(5, &mut a);
+        q.sample(5, &mut b);
+        u.sample(5, &mut c);
+        assert_eq!(a, b);
+        for s in [&a, &c] {
+            let mut t = s.clone();
+            t.sort();
+            t.dedup();
+            assert_eq!(t.len(), 5, "iteration {it}: {s:?}");
+            assert!(t.iter().all(|&i| i < 50));
+        }
+        max_rank = max_rank.max(a.iter().map(|&i| 49 - conf[i] as usize).max().unwrap());
+    }
+    // PROSAC's pool grows as T_n ≈ T_N C(n, m) / C(N, m) (T_N = 200 000): about 22 points after
+    // 3000 samples, all of them after T_N samples.
+    assert!((15..40).contains(&max_rank), "{max_rank}");
+    for _ in 0..200_000 {
+        p.sample(5, &mut a);
+        max_rank = max_rank.max(a.iter().map(|&i| 49 - conf[i] as usize).max().unwrap());
+    }
+    assert_eq!(max_rank, 49);
+}

@@ -1,0 +1,192 @@
+//! Minimal and non-minimal solvers on exact synthetic data (proptest).
+
+use openglue::geometry::linalg::{self, Mat3};
+use openglue::geometry::pose;
+use openglue::geometry::solvers::{self, Point};
+use openglue::nn::weights::random::SplitMix64;
+use proptest::prelude::*;
+
+fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
+    let axis = [rng.normal(), rng.normal(), rng.normal()];
+    let n = linalg::dot(&axis, &axis).sqrt();
+    let a = rng.range(-max_angle, max_angle);
+    let k = linalg::skew(&[axis[0] / n, axis[1] / n, axis[2] / n]);
+    let k2 = linalg::mul(&k, &k);
+    let mut r = linalg::IDENTITY;
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i][j] += a.sin() * k[i][j] + (1.0 - a.cos()) * k2[i][j];
+        }
+    }
+    r
+}
+
+/// A random two-view scene: (R, t) and `n` calibrated correspondences in front of both cameras.
+fn scene(seed: u64, n: usize) -> (Mat3, [f64; 3], Vec<Point>, Vec<Point>) {
+    let mut rng = SplitMix64(seed);
+    let r = rotation(&mut rng, 0.5);
+    let t = [rng.range(-1.0, 1.0), rng.range(-0.5, 0.5), rng.range(-0.3, 0.3)];
+    let (mut a, mut b) = (vec![], vec![]);
+    while a.len() < n {
+        let x0 = [rng.range(-1.5, 1.5), rng.range(-1.5, 1.5), rng.range(3.0, 8.0)];
+        let x1 = linalg::mul_vec(&r, &x0);
+        let x1 = [x1[0] + t[0], x1[1] + t[1], x1[2] + t[2]];
+        if x1[2] < 0.5 {
+            continue;
+        }
+        a.push([x0[0] / x0[2], x0[1] / x0[2]]);
+        b.push([x1[0] / x1[2], x1[1] / x1[2]]);
+    }
+    (r, t, a, b)
+}
+
+fn to_pixels(p: &[Point], k: &Mat3) -> Vec<Point> {
+    p.iter().map(|q| [k[0][0] * q[0] + k[0][2], k[1][1] * q[1] + k[1][2]]).collect()
+}
+
+fn dist_projective(a: &Mat3, b: &Mat3) -> f64 {
+    let a = linalg::normalize_projective(a).unwrap();
+    let b = linalg::normalize_projective(b).unwrap();
+    let d: f64 = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).powi(2)).sum();
+    let s: f64 = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x + y).powi(2)).sum();
+    d.min(s).sqrt()
+}
+
+fn algebraic(f: &Mat3, a: &Point, b: &Point) -> f64 {
+    let v = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
+    (b[0] * v[0] + b[1] * v[1] + v[2]) / linalg::norm(f)
+}
+
+fn kmat(f: f64, cx: f64, cy: f64) -> Mat3 {
+    [[f, 0.0, cx], [0.0, f * 1.05, cy], [0.0, 0.0, 1.0]]
+}
+
+fn f_from(e: &Mat3, k0: &Mat3, k1: &Mat3) -> Mat3 {
+    let k0i = linalg::inverse(k0).unwrap();
+    let k1i = linalg::inverse(k1).unwrap();
+    linalg::mul(&linalg::mul(&linalg::transpose(&k1i), e), &k0i)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    #[test]
+    fn five_point_recovers_e(seed in any::<u64>()) {
+        let (r, t, a, b) = scene(seed, 5);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let sols = solvers::essential_5pt(&a, &b).unwrap();
+        prop_assert!(!sols.is_empty() && sols.len() <= 10);
+        for e in &sols {
+            for i in 0..5 {
+                prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
+            }
+        }
+        let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        prop_assert!(best < 1e-7, "best {best}");
+    }
+
+    #[test]
+    fn seven_point_recovers_f(seed in any::<u64>()) {
+        let (r, t, a, b) = scene(seed, 7);
+        let (k0, k1) = (kmat(700.0, 320.0, 240.0), kmat(900.0, 500.0, 380.0));
+        let f_true = f_from(&pose::essential_from_rt(&r, &t), &k0, &k1);
+        let (pa, pb) = (to_pixels(&a, &k0), to_pixels(&b, &k1));
+        let sols = solvers::fundamental_7pt(&pa, &pb).unwrap();
+        prop_assert!(!sols.is_empty() && sols.len() <= 3);
+        let best = sols.iter().map(|f| dist_projective(f, &f_true)).fold(f64::INFINITY, f64::min);
+        prop_assert!(best < 1e-7, "best {best}");
+        for f in &sols {
+            prop_assert!(linalg::det(f).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn eight_point_recovers_f_and_is_scale_invariant(seed in any::<u64>(), s in 0.1f64..10.0, n in 8usize..40) {
+        let (r, t, a, b) = scene(seed, n);
+        let (k0, k1) = (kmat(700.0, 320.0, 240.0), kmat(900.0, 500.0, 380.0));
+        let f_true = f_from(&pose::essential_from_rt(&r, &t), &k0, &k1);
+        let (pa, pb) = (to_pixels(&a, &k0), to_pixels(&b, &k1));
+        let f = solvers::fundamental_8pt(&pa, &pb, None).unwrap();
+        prop_assert_eq!(f.len(), 1);
+        prop_assert!(dist_projective(&f[0], &f_true) < 1e-9);
+        for i in 0..n {
+            prop_assert!(algebraic(&f[0], &pa[i], &pb[i]).abs() < 1e-9);
+        }
+        // Rescaling pixels x' = s x transforms F as S⁻ᵀ F S⁻¹ (S = diag(s, s, 1)).
+        let sa: Vec<Point> = pa.iter().map(|p| [s * p[0], s * p[1]]).collect();
+        let sb: Vec<Point> = pb.iter().map(|p| [s * p[0], s * p[1]]).collect();
+        let fs = solvers::fundamental_8pt(&sa, &sb, None).unwrap();
+        let si = [[1.0 / s, 0.0, 0.0], [0.0, 1.0 / s, 0.0], [0.0, 0.0, 1.0]];
+        let expect = linalg::mul(&linalg::mul(&si, &f[0]), &si);
+        prop_assert!(dist_projective(&fs[0], &expect) < 1e-9);
+        // Weighted: zero weights exclude points (here: outliers get weight 0).
+        let mut wb = pb.clone();
+        let mut w = vec![1.0; n];
+        wb[0] = [wb[0][0] + 50.0, wb[0][1] - 30.0];
+        w[0] = 0.0;
+        if n > 8 {
+            let fw = solvers::fundamental_8pt(&pa, &wb, Some(&w)).unwrap();
+            prop_assert!(dist_projective(&fw[0], &f_true) < 1e-9);
+        }
+    }
+
+    #[test]
+    fn homography_recovers_h_and_is_scale_invariant(seed in any::<u64>(), s in 0.1f64..10.0, n in 4usize..30) {
+        let mut rng = SplitMix64(seed);
+        let mut h = [[0.0; 3]; 3];
+        for (i, row) in h.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
+            }
+        }
+        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let a: Vec<Point> = (0..n).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
+        let b: Vec<Point> = a.iter().map(|p| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] }).collect();
+        let est = solvers::homography_dlt(&a, &b, None).unwrap();
+        prop_assert_eq!(est.len(), 1);
+        prop_assert!(dist_projective(&est[0], &h) < 1e-9);
+        for i in 0..n {
+            let v = linalg::mul_vec(&est[0], &[a[i][0], a[i][1], 1.0]);
+            prop_assert!((v[0] / v[2] - b[i][0]).hypot(v[1] / v[2] - b[i][1]) < 1e-9 * 640.0);
+        }
+        let sa: Vec<Point> = a.iter().map(|p| [s * p[0], s * p[1]]).collect();
+        let sb: Vec<Point> = b.iter().map(|p| [s * p[0], s * p[1]]).collect();
+        let hs = solvers::homography_dlt(&sa, &sb, None).unwrap();
+        let sm = [[s, 0.0, 0.0], [0.0, s, 0.0], [0.0, 0.0, 1.0]];
+        let smi = [[1.0 / s, 0.0, 0.0], [0.0, 1.0 / s, 0.0], [0.0, 0.0, 1.0]];
+        prop_assert!(dist_projective(&hs[0], &linalg::mul(&linalg::mul(&sm, &est[0]), &smi)) < 1e-9);
+    }
+
+    #[test]
+    fn essential_linear_and_pose(seed in any::<u64>(), n in 8usize..50) {
+        let (r, t, a, b) = scene(seed, n);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let e = solvers::essential_linear(&a, &b, None).unwrap();
+        prop_assert!(dist_projective(&e[0], &e_true) < 1e-9);
+        let (rr, tt, nf) = pose::recover_pose(&e[0], &a, &b, None).unwrap();
+        prop_assert_eq!(nf, n);
+        let tn = linalg::dot(&t, &t).sqrt();
+        for i in 0..3 {
+            prop_assert!((tt[i] - t[i] / tn).abs() < 1e-9);
+            for j in 0..3 { prop_assert!((rr[i][j] - r[i][j]).abs() < 1e-9); }
+        }
+    }
+}
+
+#[test]
+fn degenerate_inputs_give_errors_or_no_model() {
+    let p: Vec<Point> = vec![[1.0, 2.0]; 8];
+    assert!(solvers::fundamental_8pt(&p, &p, None).unwrap().is_empty());
+    assert!(solvers::homography_dlt(&p[..4], &p[..4], None).unwrap().is_empty());
+    assert!(solvers::essential_5pt(&p[..5], &p[..5]).unwrap().is_empty());
+    // collinear 4 points
+    let c: Vec<Point> = (0..4).map(|i| [i as f64, 2.0 * i as f64 + 1.0]).collect();
+    let d: Vec<Point> = vec![[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]];
+    assert!(solvers::homography_dlt(&c, &d, None).unwrap().is_empty());
+    assert!(solvers::fundamental_8pt(&p[..7], &p[..7], None).is_err());
+    let mut q = p.clone();
+    q[3] = [f64::NAN, 0.0];
+    assert!(solvers::fundamental_8pt(&q, &p, None).is_err());
+    assert!(solvers::essential_5pt(&q[..4], &p[..4]).is_err());
+    assert!(solvers::fundamental_7pt(&q, &p).is_err());
+}
