@@ -10,12 +10,7 @@ pub enum Error {
     /// A tensor is missing from a state dict or features file.
     MissingTensor { source: String, key: String },
     /// A tensor has the wrong shape.
-    Shape {
-        source: String,
-        key: String,
-        expected: String,
-        found: Vec<usize>,
-    },
+    Shape { source: String, key: String, expected: String, found: Vec<usize> },
     /// Inputs are individually valid but do not fit together (for example descriptor width vs model width).
     Mismatch { what: String, message: String },
     /// An input value is invalid (NaN keypoints, zero image size, …).
@@ -41,9 +36,7 @@ impl Error {
         match self {
             Error::Format { message, .. } => Error::Format { source: path.into(), message },
             Error::MissingTensor { key, .. } => Error::MissingTensor { source: path.into(), key },
-            Error::Shape { key, expected, found, .. } => {
-                Error::Shape { source: path.into(), key, expected, found }
-            }
+            Error::Shape { key, expected, found, .. } => Error::Shape { source: path.into(), key, expected, found },
             other => other,
         }
     }
@@ -56,10 +49,9 @@ impl fmt::Display for Error {
             Error::MissingTensor { source, key } => {
                 write!(f, "{source}: tensor '{key}' is missing")
             }
-            Error::Shape { source, key, expected, found } => write!(
-                f,
-                "{source}: tensor '{key}' has shape {found:?}, expected {expected}"
-            ),
+            Error::Shape { source, key, expected, found } => {
+                write!(f, "{source}: tensor '{key}' has shape {found:?}, expected {expected}")
+            }
             Error::Mismatch { what, message } => write!(f, "{what}: {message}"),
             Error::InvalidInput { what, message } => write!(f, "invalid {what}: {message}"),
             Error::Config(m) => write!(f, "configuration: {m}"),

@@ -22,7 +22,8 @@
 pub mod error;
 pub mod features;
 pub mod geometry;
-#[cfg(feature = "images")] pub mod image_io;
+#[cfg(feature = "images")]
+pub mod image_io;
 pub mod nn;
 mod parallel;
 pub mod real;

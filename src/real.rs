@@ -280,11 +280,7 @@ fn reduce_lanes<T: Real>(acc: &[T; LANES]) -> T {
 }
 
 #[inline(always)]
-fn dispatch_f32<R>(
-    generic: impl FnOnce() -> R,
-    avx2: impl FnOnce() -> R,
-    avx512: impl FnOnce() -> R,
-) -> R {
+fn dispatch_f32<R>(generic: impl FnOnce() -> R, avx2: impl FnOnce() -> R, avx512: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {

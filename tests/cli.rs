@@ -150,8 +150,7 @@ fn bad_inputs_are_clear_errors() {
     let out = dir.join("m.json");
     let os = |p: &Path| p.as_os_str().to_owned();
     let mf = |w: &Path, f0: &Path, f1: &Path, extra: &[&str]| -> Vec<std::ffi::OsString> {
-        let mut v: Vec<std::ffi::OsString> =
-            ["match-features", "--weights"].iter().map(Into::into).collect();
+        let mut v: Vec<std::ffi::OsString> = ["match-features", "--weights"].iter().map(Into::into).collect();
         v.push(os(w));
         v.push("--features0".into());
         v.push(os(f0));

@@ -24,7 +24,15 @@ fn tmpdir(name: &str) -> PathBuf {
 }
 
 fn extract(image: &Path, extra: &[&str], output: &Path) -> Output {
-    bin().arg("extract").arg(image).args(["--features", "sift-opencv"]).args(extra).arg("--output").arg(output).output().unwrap()
+    bin()
+        .arg("extract")
+        .arg(image)
+        .args(["--features", "sift-opencv"])
+        .args(extra)
+        .arg("--output")
+        .arg(output)
+        .output()
+        .unwrap()
 }
 
 fn decode(path: &Path) -> GrayImage {
@@ -179,7 +187,8 @@ fn usage_errors() {
         .output()
         .unwrap();
     assert_fails_naming(&o, "sift-kornia is not available", 1);
-    let o = bin().arg("extract").arg(fixture("coffee.png")).args(["--features", "surf", "-o"]).arg(&out).output().unwrap();
+    let o =
+        bin().arg("extract").arg(fixture("coffee.png")).args(["--features", "surf", "-o"]).arg(&out).output().unwrap();
     assert_fails_naming(&o, "surf", 2);
     let o = extract(&fixture("coffee.png"), &["--resize", "640by480"], &out);
     assert_fails_naming(&o, "640by480", 2);

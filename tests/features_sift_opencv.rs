@@ -113,7 +113,11 @@ fn keypoint_counts_before_and_after_nms_match_cv2_within_one_percent() {
 fn sift_opencv_reproduces_cv2_on_real_photographs() {
     for name in ["camera", "coffee"] {
         let (full, geo, n, ours) = reproduction(name);
-        println!("{name}: cv2 {n} keypoints, ours {ours}; reproduced {:.2}% (geometry only {:.2}%)", 100.0 * full, 100.0 * geo);
+        println!(
+            "{name}: cv2 {n} keypoints, ours {ours}; reproduced {:.2}% (geometry only {:.2}%)",
+            100.0 * full,
+            100.0 * geo
+        );
         assert!(full >= 0.90, "{name}: only {:.2}% of cv2's keypoints reproduced", 100.0 * full);
     }
 }

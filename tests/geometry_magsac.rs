@@ -1,24 +1,13 @@
 //! MAGSAC++ on synthetic scenes: accuracy, determinism, degenerate input.
 
+mod common;
+
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
 use openglue::geometry::solvers::Point;
 use openglue::nn::weights::random::SplitMix64;
 
-fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
-    let axis = [rng.normal(), rng.normal(), rng.normal()];
-    let n = linalg::dot(&axis, &axis).sqrt();
-    let a = rng.range(-max_angle, max_angle);
-    let k = linalg::skew(&[axis[0] / n, axis[1] / n, axis[2] / n]);
-    let k2 = linalg::mul(&k, &k);
-    let mut r = linalg::IDENTITY;
-    for i in 0..3 {
-        for j in 0..3 {
-            r[i][j] += a.sin() * k[i][j] + (1.0 - a.cos()) * k2[i][j];
-        }
-    }
-    r
-}
+use common::random_rotation as rotation;
 
 struct Scene {
     r: Mat3,

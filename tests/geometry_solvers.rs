@@ -1,25 +1,14 @@
 //! Minimal and non-minimal solvers on exact synthetic data (proptest).
 
+mod common;
+
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::pose;
 use openglue::geometry::solvers::{self, Point};
 use openglue::nn::weights::random::SplitMix64;
 use proptest::prelude::*;
 
-fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
-    let axis = [rng.normal(), rng.normal(), rng.normal()];
-    let n = linalg::dot(&axis, &axis).sqrt();
-    let a = rng.range(-max_angle, max_angle);
-    let k = linalg::skew(&[axis[0] / n, axis[1] / n, axis[2] / n]);
-    let k2 = linalg::mul(&k, &k);
-    let mut r = linalg::IDENTITY;
-    for i in 0..3 {
-        for j in 0..3 {
-            r[i][j] += a.sin() * k[i][j] + (1.0 - a.cos()) * k2[i][j];
-        }
-    }
-    r
-}
+use common::random_rotation as rotation;
 
 /// A random two-view scene: (R, t) and `n` calibrated correspondences in front of both cameras.
 fn scene(seed: u64, n: usize) -> (Mat3, [f64; 3], Vec<Point>, Vec<Point>) {

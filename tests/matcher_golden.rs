@@ -96,7 +96,8 @@ fn max_abs_diff(a: impl Iterator<Item = f64>, b: &[f64]) -> f64 {
 fn fixture_set_is_complete() {
     let cs = cases();
     assert!(cs.len() >= 17, "only {} cases", cs.len());
-    let kinds: std::collections::BTreeSet<_> = cs.iter().map(|c| c.json["attention"].as_str().unwrap().to_string()).collect();
+    let kinds: std::collections::BTreeSet<_> =
+        cs.iter().map(|c| c.json["attention"].as_str().unwrap().to_string()).collect();
     assert_eq!(kinds.len(), 4, "attention kinds covered: {kinds:?}");
     let methods: std::collections::BTreeSet<_> =
         cs.iter().map(|c| c.json["side_info_method"].as_str().unwrap().to_string()).collect();

@@ -11,7 +11,13 @@ use openglue::nn::weights::random::{random_state_dict, SplitMix64};
 use openglue::nn::{AttentionKind, MatcherConfig, OpenGlue};
 use proptest::prelude::*;
 
-fn small_config(attention: AttentionKind, heads: usize, side: SideInfoMethod, residual: bool, offset: bool) -> MatcherConfig {
+fn small_config(
+    attention: AttentionKind,
+    heads: usize,
+    side: SideInfoMethod,
+    residual: bool,
+    offset: bool,
+) -> MatcherConfig {
     MatcherConfig {
         descriptor_dim: 16,
         num_stages: 2,

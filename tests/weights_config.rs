@@ -18,7 +18,9 @@ fn config(attention: AttentionKind, heads: usize) -> MatcherConfig {
 #[test]
 fn config_is_inferred_from_shapes() {
     for side in SideInfoMethod::ALL {
-        for (attention, heads) in [(AttentionKind::Softmax, 4), (AttentionKind::FavorRelu, 2), (AttentionKind::FavorSoftmax, 1)] {
+        for (attention, heads) in
+            [(AttentionKind::Softmax, 4), (AttentionKind::FavorRelu, 2), (AttentionKind::FavorSoftmax, 1)]
+        {
             let mut c = config(attention, heads);
             c.side_info = side;
             c.residual = side != SideInfoMethod::Scale;
@@ -41,7 +43,10 @@ fn shape_mismatch_names_file_key_and_shapes() {
     let key = "attention_gnn.layers.1.module.mha.in_proj_v.weight";
     sd.tensors.insert(key.into(), Tensor::new(vec![32, 31, 1], vec![0.0; 32 * 31]));
     let e = OpenGlue::<f32>::from_state_dict(&sd, c.clone()).unwrap_err().to_string();
-    assert!(e.contains("my_model.ckpt") && e.contains(key) && e.contains("[32, 31, 1]") && e.contains("[32, 32, 1]"), "{e}");
+    assert!(
+        e.contains("my_model.ckpt") && e.contains(key) && e.contains("[32, 31, 1]") && e.contains("[32, 32, 1]"),
+        "{e}"
+    );
 
     let mut sd = random_state_dict(&c, 1);
     sd.source = "my_model.ckpt".into();

@@ -40,16 +40,10 @@ fn message(e: &Error) -> String {
 
 fn expect_err(bytes: &[u8], needle: &str) -> String {
     match read_torch_checkpoint(bytes, "test.pth") {
-        Ok(sd) => panic!(
-            "expected an error containing {needle:?}, got {} tensors",
-            sd.tensors.len()
-        ),
+        Ok(sd) => panic!("expected an error containing {needle:?}, got {} tensors", sd.tensors.len()),
         Err(e) => {
             let m = message(&e);
-            assert!(
-                m.contains(needle),
-                "error {m:?} does not contain {needle:?}"
-            );
+            assert!(m.contains(needle), "error {m:?} does not contain {needle:?}");
             assert_eq!(e.to_string(), format!("test.pth: {m}"));
             m
         }
@@ -73,27 +67,14 @@ fn check_against_json(path: &Path) -> usize {
     assert_eq!(got, want, "{name}: key sets differ");
     for (key, e) in exp {
         let t = &sd.tensors[key];
-        let shape: Vec<usize> = e["shape"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_u64().unwrap() as usize)
-            .collect();
+        let shape: Vec<usize> = e["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
         assert_eq!(t.shape, shape, "{name}: {key} shape");
         let bits = e["bits"].as_array().unwrap();
         assert_eq!(t.data.len(), bits.len(), "{name}: {key} numel");
         for (i, (v, b)) in t.data.iter().zip(bits).enumerate() {
             let want = f64::from_bits(u64::from_str_radix(b.as_str().unwrap(), 16).unwrap());
-            let same = if want.is_nan() {
-                v.is_nan()
-            } else {
-                v.to_bits() == want.to_bits()
-            };
-            assert!(
-                same,
-                "{name}: {key}[{i}] = {v:e}, expected {want:e} ({})",
-                e["dtype"]
-            );
+            let same = if want.is_nan() { v.is_nan() } else { v.to_bits() == want.to_bits() };
+            assert!(same, "{name}: {key}[{i}] = {v:e}, expected {want:e} ({})", e["dtype"]);
         }
     }
     sd.tensors.len()
@@ -102,10 +83,7 @@ fn check_against_json(path: &Path) -> usize {
 #[test]
 fn every_fixture_matches_its_expected_values_exactly() {
     let files = checkpoint_fixtures();
-    assert!(
-        files.len() >= 9,
-        "expected the generated fixtures, found {files:?}"
-    );
+    assert!(files.len() >= 9, "expected the generated fixtures, found {files:?}");
     for f in &files {
         let n = check_against_json(f);
         assert!(n > 0, "{}: no tensors", f.display());
@@ -154,13 +132,8 @@ fn lightning_checkpoints_return_the_state_dict_only() {
         }
     }
     let sd = read_torch_checkpoint(&read(&fixture_dir().join("lightning_like.ckpt")), "x").unwrap();
-    assert!(
-        sd.tensors.keys().all(|k| k.starts_with("superglue.")),
-        "prefix kept: {:?}",
-        sd.tensors.keys()
-    );
-    let sd =
-        read_torch_checkpoint(&read(&fixture_dir().join("lightning_trainer.ckpt")), "x").unwrap();
+    assert!(sd.tensors.keys().all(|k| k.starts_with("superglue.")), "prefix kept: {:?}", sd.tensors.keys());
+    let sd = read_torch_checkpoint(&read(&fixture_dir().join("lightning_trainer.ckpt")), "x").unwrap();
     assert_eq!(sd.expect("bin_score", &[]).unwrap().data, vec![1.0]);
     sd.expect("net.0.weight", &[4, 3]).unwrap();
 }
@@ -175,8 +148,7 @@ fn project_checkpoints_read_without_error() {
     for p in rd.map(|e| e.unwrap().path()) {
         if matches!(p.extension().and_then(|e| e.to_str()), Some("ckpt" | "pth")) {
             let bytes = read(&p);
-            let sd = read_torch_checkpoint(&bytes, &p.display().to_string())
-                .unwrap_or_else(|e| panic!("{e}"));
+            let sd = read_torch_checkpoint(&bytes, &p.display().to_string()).unwrap_or_else(|e| panic!("{e}"));
             assert!(!sd.tensors.is_empty(), "{}: no tensors", p.display());
         }
     }
@@ -188,10 +160,7 @@ fn project_checkpoints_read_without_error() {
 #[test]
 fn project_checkpoint_matches_its_safetensors_export() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights");
-    let (ckpt, st) = (
-        dir.join("lightning.ckpt"),
-        dir.join("lightning_expected.safetensors"),
-    );
+    let (ckpt, st) = (dir.join("lightning.ckpt"), dir.join("lightning_expected.safetensors"));
     if !ckpt.exists() || !st.exists() {
         return;
     }
@@ -207,29 +176,20 @@ fn project_checkpoint_matches_its_safetensors_export() {
         for (name, view) in expected.tensors() {
             let t = sd.expect(&format!("{prefix}{name}"), view.shape()).unwrap();
             let want: Vec<f64> = match view.dtype() {
-                safetensors::Dtype::F32 => view
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-                    .collect(),
-                safetensors::Dtype::I64 => view
-                    .data()
-                    .chunks_exact(8)
-                    .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
-                    .collect(),
-                safetensors::Dtype::F64 => view
-                    .data()
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-                    .collect(),
+                safetensors::Dtype::F32 => {
+                    view.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()
+                }
+                safetensors::Dtype::I64 => {
+                    view.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64).collect()
+                }
+                safetensors::Dtype::F64 => {
+                    view.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
+                }
                 other => panic!("{name}: unexpected dtype {other:?}"),
             };
             assert_eq!(t.data.len(), want.len(), "{name}");
             for (i, (a, b)) in t.data.iter().zip(&want).enumerate() {
-                assert!(
-                    a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
-                    "{prefix}{name}[{i}]: {a} vs {b}"
-                );
+                assert!(a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()), "{prefix}{name}[{i}]: {a} vs {b}");
             }
         }
     }
@@ -314,11 +274,7 @@ fn build_zip(entries: &[(&str, &[u8])], zip64: bool) -> Vec<u8> {
         central.extend(0x0201_4b50u32.to_le_bytes());
         central.extend([45, 0, 45, 0, 0, 0, 0, 0, 0, 0, 0, 0]); // made by, needed, flags, method, time, date
         central.extend(0u32.to_le_bytes());
-        let (c32, o32) = if zip64 {
-            (u32::MAX, u32::MAX)
-        } else {
-            (data.len() as u32, offset as u32)
-        };
+        let (c32, o32) = if zip64 { (u32::MAX, u32::MAX) } else { (data.len() as u32, offset as u32) };
         central.extend(c32.to_le_bytes());
         central.extend(c32.to_le_bytes());
         central.extend((name.len() as u16).to_le_bytes());
@@ -354,11 +310,8 @@ fn build_zip(entries: &[(&str, &[u8])], zip64: bool) -> Vec<u8> {
     }
     out.extend(0x0605_4b50u32.to_le_bytes());
     out.extend([0, 0, 0, 0]);
-    let (n16, s32, o32) = if zip64 {
-        (u16::MAX, u32::MAX, u32::MAX)
-    } else {
-        (n as u16, central.len() as u32, cd_offset as u32)
-    };
+    let (n16, s32, o32) =
+        if zip64 { (u16::MAX, u32::MAX, u32::MAX) } else { (n as u16, central.len() as u32, cd_offset as u32) };
     out.extend(n16.to_le_bytes());
     out.extend(n16.to_le_bytes());
     out.extend(s32.to_le_bytes());
@@ -403,11 +356,7 @@ impl P {
         }
     }
     fn global(self, m: &str, n: &str) -> P {
-        self.op(b'c')
-            .raw(m.as_bytes())
-            .op(b'\n')
-            .raw(n.as_bytes())
-            .op(b'\n')
+        self.op(b'c').raw(m.as_bytes()).op(b'\n').raw(n.as_bytes()).op(b'\n')
     }
     fn ints(self, v: &[i64]) -> P {
         let mut p = self.mark();
@@ -426,15 +375,7 @@ impl P {
     fn tensor(self, key: &str, numel: i64, offset: i64, size: &[i64], stride: &[i64]) -> P {
         self.tensor_typed("FloatStorage", key, numel, offset, size, stride)
     }
-    fn tensor_typed(
-        self,
-        st: &str,
-        key: &str,
-        numel: i64,
-        offset: i64,
-        size: &[i64],
-        stride: &[i64],
-    ) -> P {
+    fn tensor_typed(self, st: &str, key: &str, numel: i64, offset: i64, size: &[i64], stride: &[i64]) -> P {
         self.global("torch._utils", "_rebuild_tensor_v2")
             .mark()
             .mark()
@@ -463,10 +404,7 @@ fn checkpoint(pkl: &[u8], storages: &[(&str, Vec<u8>)]) -> Vec<u8> {
 }
 
 fn checkpoint_with(prefix: &str, pkl: &[u8], storages: &[(&str, Vec<u8>)], zip64: bool) -> Vec<u8> {
-    let names: Vec<String> = storages
-        .iter()
-        .map(|(k, _)| format!("{prefix}/data/{k}"))
-        .collect();
+    let names: Vec<String> = storages.iter().map(|(k, _)| format!("{prefix}/data/{k}")).collect();
     let pkl_name = format!("{prefix}/data.pkl");
     let bo_name = format!("{prefix}/byteorder");
     let mut entries: Vec<(&str, &[u8])> = vec![(&pkl_name, pkl), (&bo_name, b"little")];
@@ -482,13 +420,7 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 
 /// `{"w": tensor}` over a 6-element float storage.
 fn simple(size: &[i64], stride: &[i64], offset: i64, numel: i64, stored: usize) -> Vec<u8> {
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .s("w")
-        .tensor("0", numel, offset, size, stride)
-        .op(b'u')
-        .stop();
+    let pkl = P::new().op(b'}').mark().s("w").tensor("0", numel, offset, size, stride).op(b'u').stop();
     let data = f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     checkpoint(&pkl, &[("0", data[..stored.min(24)].to_vec())])
 }
@@ -500,15 +432,9 @@ fn simple(size: &[i64], stride: &[i64], offset: i64, numel: i64, stored: usize) 
 #[test]
 fn hand_made_views_and_zip64() {
     let sd = read_torch_checkpoint(&simple(&[2, 3], &[3, 1], 0, 6, 24), "t").unwrap();
-    assert_eq!(
-        sd.get("w").unwrap().data,
-        vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
-    );
+    assert_eq!(sd.get("w").unwrap().data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     let sd = read_torch_checkpoint(&simple(&[3, 2], &[1, 3], 0, 6, 24), "t").unwrap();
-    assert_eq!(
-        sd.get("w").unwrap().data,
-        vec![1.0, 4.0, 2.0, 5.0, 3.0, 6.0]
-    );
+    assert_eq!(sd.get("w").unwrap().data, vec![1.0, 4.0, 2.0, 5.0, 3.0, 6.0]);
     let sd = read_torch_checkpoint(&simple(&[2], &[2], 1, 6, 24), "t").unwrap();
     assert_eq!(sd.get("w").unwrap().data, vec![2.0, 4.0]);
     let sd = read_torch_checkpoint(&simple(&[], &[], 5, 6, 24), "t").unwrap();
@@ -519,24 +445,10 @@ fn hand_made_views_and_zip64() {
     assert_eq!(sd.get("w").unwrap().shape, vec![0, 9]);
 
     // zip64 extra fields and end records, and an arbitrary folder name.
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .s("w")
-        .tensor("k", 6, 0, &[6], &[1])
-        .op(b'u')
-        .stop();
-    let z = checkpoint_with(
-        "some_model",
-        &pkl,
-        &[("k", f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))],
-        true,
-    );
+    let pkl = P::new().op(b'}').mark().s("w").tensor("k", 6, 0, &[6], &[1]).op(b'u').stop();
+    let z = checkpoint_with("some_model", &pkl, &[("k", f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))], true);
     let sd = read_torch_checkpoint(&z, "t").unwrap();
-    assert_eq!(
-        sd.get("w").unwrap().data,
-        vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
-    );
+    assert_eq!(sd.get("w").unwrap().data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
 
     // Lightning shape: the "state_dict" entry wins; invalid tensors elsewhere are harmless.
     let pkl = P::new()
@@ -606,16 +518,10 @@ fn not_a_checkpoint() {
     // Legacy (torch < 1.6) files start with a pickled magic number.
     expect_err(&[0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46], "legacy");
     expect_err(b"PK\x03\x04 only a header", "end-of-central-directory");
-    expect_err(
-        &build_zip(&[("a/b.txt", b"x")], false),
-        "no '<folder>/data.pkl'",
-    );
+    expect_err(&build_zip(&[("a/b.txt", b"x")], false), "no '<folder>/data.pkl'");
     let two = build_zip(&[("a/data.pkl", b"N."), ("b/data.pkl", b"N.")], false);
     expect_err(&two, "2 top-level data.pkl");
-    expect_err(
-        &checkpoint(b"\x80\x02N.", &[]),
-        "the saved object is a None, expected a dict",
-    );
+    expect_err(&checkpoint(b"\x80\x02N.", &[]), "the saved object is a None, expected a dict");
     let bo = build_zip(&[("a/data.pkl", b"}."), ("a/byteorder", b"middle")], false);
     expect_err(&bo, "byte order must be 'little' or 'big'");
     assert!(!is_zip(b"") && !is_zip(b"PK") && is_zip(b"PK\x03\x04"));
@@ -628,15 +534,11 @@ fn deflated_entry_is_rejected_by_name() {
     let needle = b"plain_default/data.pkl";
     let cd = (0..bytes.len() - 4)
         .find(|&i| {
-            bytes[i..i + 4] == [0x50, 0x4b, 0x01, 0x02]
-                && bytes.get(i + 46..).is_some_and(|r| r.starts_with(needle))
+            bytes[i..i + 4] == [0x50, 0x4b, 0x01, 0x02] && bytes.get(i + 46..).is_some_and(|r| r.starts_with(needle))
         })
         .unwrap();
     bytes[cd + 10] = 8;
-    let m = expect_err(
-        &bytes,
-        "zip entry 'plain_default/data.pkl' is compressed (deflate)",
-    );
+    let m = expect_err(&bytes, "zip entry 'plain_default/data.pkl' is compressed (deflate)");
     assert!(m.contains("STORED"));
 }
 
@@ -647,12 +549,7 @@ fn truncated_files_are_errors() {
         let step = if bytes.len() < 9000 { 1 } else { 7 };
         for cut in (0..bytes.len()).step_by(step) {
             let r = read_torch_checkpoint(&bytes[..cut], "cut");
-            assert!(
-                r.is_err(),
-                "{} cut at {cut} of {} loaded",
-                path.display(),
-                bytes.len()
-            );
+            assert!(r.is_err(), "{} cut at {cut} of {} loaded", path.display(), bytes.len());
         }
     }
 }
@@ -683,152 +580,74 @@ fn byte_flips_never_panic() {
         }
     }
     // Flips inside tensor data load (with other values); structural ones must be caught.
-    assert!(
-        errors > 0 && errors < total,
-        "{errors} errors out of {total}"
-    );
+    assert!(errors > 0 && errors < total, "{errors} errors out of {total}");
 }
 
 #[test]
 fn storage_problems() {
     // The zip entry is shorter than the storage's declared size.
-    let m = expect_err(
-        &simple(&[6], &[1], 0, 6, 10),
-        "expected 24 bytes of storage",
-    );
-    assert!(
-        m.contains("zip entry 'archive/data/0'") && m.contains("found 10"),
-        "{m}"
-    );
+    let m = expect_err(&simple(&[6], &[1], 0, 6, 10), "expected 24 bytes of storage");
+    assert!(m.contains("zip entry 'archive/data/0'") && m.contains("found 10"), "{m}");
     // The view reaches past the storage.
-    expect_err(
-        &simple(&[7], &[1], 0, 6, 24),
-        "reaches element 6, but its storage holds 6",
-    );
+    expect_err(&simple(&[7], &[1], 0, 6, 24), "reaches element 6, but its storage holds 6");
     expect_err(&simple(&[2, 3], &[4, 1], 0, 6, 24), "reaches element 6");
     expect_err(&simple(&[1], &[1], 6, 6, 24), "reaches element 6");
     // Missing storage entry.
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .s("w")
-        .tensor("9", 1, 0, &[1], &[1])
-        .op(b'u')
-        .stop();
-    expect_err(
-        &checkpoint(&pkl, &[]),
-        "zip entry 'archive/data/9' for storage '9' is missing",
-    );
+    let pkl = P::new().op(b'}').mark().s("w").tensor("9", 1, 0, &[1], &[1]).op(b'u').stop();
+    expect_err(&checkpoint(&pkl, &[]), "zip entry 'archive/data/9' for storage '9' is missing");
     // Negative sizes, strides, offsets and numel are rejected.
     expect_err(&simple(&[-1], &[1], 0, 6, 24), "size[0] is -1");
     expect_err(&simple(&[2], &[-1], 0, 6, 24), "stride[0] is -1");
     expect_err(&simple(&[2], &[1], -3, 6, 24), "storage offset is -3");
     expect_err(&simple(&[2], &[1], 0, -6, 24), "numel is -6");
-    expect_err(
-        &simple(&[2, 3], &[1], 0, 6, 24),
-        "size has 2 dimensions but stride has 1",
-    );
+    expect_err(&simple(&[2, 3], &[1], 0, 6, 24), "size has 2 dimensions but stride has 1");
     // Unknown storage class.
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .s("w")
-        .tensor_typed("ComplexFloatStorage", "0", 1, 0, &[1], &[1])
-        .op(b'u')
-        .stop();
-    expect_err(
-        &checkpoint(&pkl, &[("0", vec![0; 8])]),
-        "unsupported storage type torch.ComplexFloatStorage",
-    );
+    let pkl =
+        P::new().op(b'}').mark().s("w").tensor_typed("ComplexFloatStorage", "0", 1, 0, &[1], &[1]).op(b'u').stop();
+    expect_err(&checkpoint(&pkl, &[("0", vec![0; 8])]), "unsupported storage type torch.ComplexFloatStorage");
 }
 
 #[test]
 fn absurd_sizes() {
     // Product overflows 64 bits.
-    expect_err(
-        &simple(&[1 << 40, 1 << 40], &[0, 0], 0, 6, 24),
-        "more elements than fit in 64 bits",
-    );
+    expect_err(&simple(&[1 << 40, 1 << 40], &[0, 0], 0, 6, 24), "more elements than fit in 64 bits");
     // Fits in 64 bits, but stride 0 would inflate a tiny file into terabytes.
     expect_err(&simple(&[1 << 40], &[0], 0, 6, 24), "exceeds what a");
     // Huge numel declared for the storage.
-    expect_err(
-        &simple(&[1], &[1], 0, i64::MAX, 24),
-        "overflows a 64-bit byte count",
-    );
-    expect_err(
-        &simple(&[1], &[1], 0, 1 << 40, 24),
-        "expected 4398046511104 bytes of storage",
-    );
+    expect_err(&simple(&[1], &[1], 0, i64::MAX, 24), "overflows a 64-bit byte count");
+    expect_err(&simple(&[1], &[1], 0, 1 << 40, 24), "expected 4398046511104 bytes of storage");
     // Too many dimensions.
     let dims = vec![1i64; 65];
     expect_err(&simple(&dims, &dims, 0, 6, 24), "65 dimensions");
     // Strides whose extent overflows.
-    expect_err(
-        &simple(&[4, 2], &[i64::MAX, 1], 0, 6, 24),
-        "strides [9223372036854775807, 1] overflow 64 bits",
-    );
+    expect_err(&simple(&[4, 2], &[i64::MAX, 1], 0, 6, 24), "strides [9223372036854775807, 1] overflow 64 bits");
 }
 
 #[test]
 fn pickle_errors_say_which_opcode_and_where() {
-    let m = expect_err(
-        &checkpoint(b"\x80\x02}\xff.", &[]),
-        "pickle opcode 0xff (unknown opcode) at byte offset 3",
-    );
+    let m = expect_err(&checkpoint(b"\x80\x02}\xff.", &[]), "pickle opcode 0xff (unknown opcode) at byte offset 3");
     assert!(m.starts_with("zip entry 'archive/data.pkl': "), "{m}");
     expect_err(&checkpoint(b"\x80\x02}", &[]), "without a STOP opcode");
-    expect_err(
-        &checkpoint(b"\x80\x06}.", &[]),
-        "unsupported pickle protocol 6",
-    );
+    expect_err(&checkpoint(b"\x80\x06}.", &[]), "unsupported pickle protocol 6");
     expect_err(&checkpoint(b"\x80\x05\x97.", &[]), "out-of-band buffers");
-    expect_err(
-        &checkpoint(b"\x80\x02h\x05.", &[]),
-        "memo entry 5 is not defined",
-    );
-    expect_err(
-        &checkpoint(b"\x80\x02X\xff\xff\xff\x7f.", &[]),
-        "needs 2147483647 bytes but only 1 remain",
-    );
-    expect_err(
-        &checkpoint(b"\x80\x04\x8d\xff\xff\xff\xff\xff\xff\xff\xff.", &[]),
-        "bytes but only 1 remain",
-    );
-    expect_err(
-        &checkpoint(b"\x80\x02T\xff\xff\xff\xff.", &[]),
-        "negative length",
-    );
+    expect_err(&checkpoint(b"\x80\x02h\x05.", &[]), "memo entry 5 is not defined");
+    expect_err(&checkpoint(b"\x80\x02X\xff\xff\xff\x7f.", &[]), "needs 2147483647 bytes but only 1 remain");
+    expect_err(&checkpoint(b"\x80\x04\x8d\xff\xff\xff\xff\xff\xff\xff\xff.", &[]), "bytes but only 1 remain");
+    expect_err(&checkpoint(b"\x80\x02T\xff\xff\xff\xff.", &[]), "negative length");
     expect_err(&checkpoint(b"\x80\x02a.", &[]), "stack is empty");
     expect_err(&checkpoint(b"\x80\x02(u.", &[]), "stack");
     expect_err(&checkpoint(b"\x80\x02}(Nu.", &[]), "odd number of items");
     expect_err(&checkpoint(b"\x80\x02NNa.", &[]), "append target is a None");
-    expect_err(
-        &checkpoint(b"\x80\x02Kx\x8c\x01a\x93.", &[]),
-        "module and name must be str",
-    );
-    expect_err(
-        &checkpoint(b"cmod\nname", &[]),
-        "not terminated by a newline",
-    );
-    expect_err(
-        &checkpoint(b"X\x02\x00\x00\x00\xff\xfe.", &[]),
-        "not valid UTF-8",
-    );
+    expect_err(&checkpoint(b"\x80\x02Kx\x8c\x01a\x93.", &[]), "module and name must be str");
+    expect_err(&checkpoint(b"cmod\nname", &[]), "not terminated by a newline");
+    expect_err(&checkpoint(b"X\x02\x00\x00\x00\xff\xfe.", &[]), "not valid UTF-8");
     expect_err(&checkpoint(b"}(X\x01\x00\x00\x00aPstr\nu.", &[]), "PERSID");
 }
 
 #[test]
 fn unsupported_tensors_in_the_state_dict_are_errors() {
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .s("q")
-        .global("torch._utils", "_rebuild_qtensor")
-        .op(b')')
-        .op(b'R')
-        .op(b'u')
-        .stop();
+    let pkl =
+        P::new().op(b'}').mark().s("q").global("torch._utils", "_rebuild_qtensor").op(b')').op(b'R').op(b'u').stop();
     expect_err(
         &checkpoint(&pkl, &[]),
         "state dict entry 'q': torch._utils._rebuild_qtensor: unsupported tensor rebuild",
@@ -856,18 +675,9 @@ fn unsupported_tensors_in_the_state_dict_are_errors() {
         .op(b'R')
         .op(b'u')
         .stop();
-    expect_err(
-        &checkpoint(&pkl, &[]),
-        "data argument is a str, expected a tensor",
-    );
+    expect_err(&checkpoint(&pkl, &[]), "data argument is a str, expected a tensor");
     // A non-string key on a tensor.
-    let pkl = P::new()
-        .op(b'}')
-        .mark()
-        .int(3)
-        .tensor("0", 6, 0, &[1], &[1])
-        .op(b'u')
-        .stop();
+    let pkl = P::new().op(b'}').mark().int(3).tensor("0", 6, 0, &[1], &[1]).op(b'u').stop();
     expect_err(&checkpoint(&pkl, &[("0", vec![0; 24])]), "under a int key");
 }
 
@@ -888,12 +698,7 @@ fn deeply_nested_pickles() {
     for _ in 1..1_000_000 {
         p = p.op(b'a');
     }
-    let pkl = p
-        .op(b's')
-        .s("w")
-        .tensor("0", 6, 0, &[1], &[1])
-        .op(b's')
-        .stop();
+    let pkl = p.op(b's').s("w").tensor("0", 6, 0, &[1], &[1]).op(b's').stop();
     let sd = read_torch_checkpoint(&checkpoint(&pkl, &[("0", vec![0; 24])]), "t").unwrap();
     assert_eq!(sd.tensors.len(), 1);
     // Self-referencing list.
@@ -921,24 +726,14 @@ fn memo_reference_bombs() {
     let bomb = p.op(b'0').op(b'}').s("laughs").get(9).op(b's').stop();
     let start = Instant::now();
     let parsed = pickle::unpickle(&bomb, "t").unwrap();
-    assert!(
-        parsed.len() < bomb.len(),
-        "{} objects for {} bytes",
-        parsed.len(),
-        bomb.len()
-    );
+    assert!(parsed.len() < bomb.len(), "{} objects for {} bytes", parsed.len(), bomb.len());
     let sd = read_torch_checkpoint(&checkpoint(&bomb, &[]), "t").unwrap();
     assert!(sd.tensors.is_empty());
     assert!(start.elapsed() < Duration::from_secs(2));
 
     // One memoised 1M-element tensor under 100 000 keys would materialise 10^11 f64s:
     // the expansion budget stops it.
-    let mut p = P::new()
-        .op(b'}')
-        .mark()
-        .s("k0")
-        .tensor("0", 1 << 20, 0, &[1 << 20], &[1])
-        .put(1);
+    let mut p = P::new().op(b'}').mark().s("k0").tensor("0", 1 << 20, 0, &[1 << 20], &[1]).put(1);
     for i in 1..100_000 {
         p = p.s(&format!("k{i}")).get(1);
     }
@@ -950,17 +745,7 @@ fn memo_reference_bombs() {
 
     // A multi-megabyte global name referenced by a million REDUCEs copies nothing.
     let long = "x".repeat(1 << 20);
-    let mut p = P::new()
-        .op(b'}')
-        .s("m")
-        .put(0)
-        .s(&long)
-        .put(1)
-        .op(0x93)
-        .put(2)
-        .op(b']')
-        .put(3)
-        .mark();
+    let mut p = P::new().op(b'}').s("m").put(0).s(&long).put(1).op(0x93).put(2).op(b']').put(3).mark();
     for _ in 0..200_000 {
         p = p.get(2).op(b')').op(b'R');
     }
@@ -985,11 +770,7 @@ fn valid_pickle() -> Vec<u8> {
     let name_len = u16::from_le_bytes([bytes[26], bytes[27]]) as usize;
     let extra_len = u16::from_le_bytes([bytes[28], bytes[29]]) as usize;
     let start = 30 + name_len + extra_len;
-    let end = start
-        + bytes[start..]
-            .windows(4)
-            .position(|w| w == b"PK\x07\x08")
-            .unwrap();
+    let end = start + bytes[start..].windows(4).position(|w| w == b"PK\x07\x08").unwrap();
     let pkl = bytes[start..end].to_vec();
     assert_eq!(pkl.last(), Some(&b'.'));
     pkl

@@ -68,10 +68,7 @@ impl Features {
             )));
         }
         if self.image_size[0] < 2 || self.image_size[1] < 2 {
-            return Err(what(format!(
-                "image_size is {:?}, expected [W, H] with W ≥ 2 and H ≥ 2",
-                self.image_size
-            )));
+            return Err(what(format!("image_size is {:?}, expected [W, H] with W ≥ 2 and H ≥ 2", self.image_size)));
         }
         let first_bad = |name: &str, vals: &mut dyn Iterator<Item = f32>| -> Result<()> {
             if let Some((i, v)) = vals.enumerate().find(|(_, v)| !v.is_finite()) {
@@ -133,9 +130,7 @@ impl Features {
             lafs: lafs
                 .data
                 .chunks_exact(6)
-                .map(|c| {
-                    [[c[0] as f32, c[1] as f32, c[2] as f32], [c[3] as f32, c[4] as f32, c[5] as f32]]
-                })
+                .map(|c| [[c[0] as f32, c[1] as f32, c[2] as f32], [c[3] as f32, c[4] as f32, c[5] as f32]])
                 .collect(),
             responses: resp.data.iter().map(|&v| v as f32).collect(),
             descriptors: desc.data.iter().map(|&v| v as f32).collect(),
@@ -152,19 +147,13 @@ impl Features {
         write_safetensors(
             vec![
                 ("keypoints".into(), OwnedTensor::f32(vec![n, 2], self.keypoints.iter().flatten().copied())),
-                (
-                    "lafs".into(),
-                    OwnedTensor::f32(vec![n, 2, 3], self.lafs.iter().flatten().flatten().copied()),
-                ),
+                ("lafs".into(), OwnedTensor::f32(vec![n, 2, 3], self.lafs.iter().flatten().flatten().copied())),
                 ("responses".into(), OwnedTensor::f32(vec![n], self.responses.iter().copied())),
                 (
                     "descriptors".into(),
                     OwnedTensor::f32(vec![n, self.descriptor_dim], self.descriptors.iter().copied()),
                 ),
-                (
-                    "image_size".into(),
-                    OwnedTensor::i64(vec![2], self.image_size.iter().map(|&v| v as i64)),
-                ),
+                ("image_size".into(), OwnedTensor::i64(vec![2], self.image_size.iter().map(|&v| v as i64))),
             ],
             metadata,
         )

@@ -71,14 +71,11 @@ impl SideInfoMethod {
     }
 
     pub fn from_name(name: &str) -> Result<SideInfoMethod> {
-        SideInfoMethod::ALL
-            .into_iter()
-            .find(|m| m.name() == name.to_ascii_lowercase())
-            .ok_or_else(|| {
-                Error::Config(format!(
-                    "unknown side-info method '{name}', expected one of none, scale, rotation, scale_rotation, affine"
-                ))
-            })
+        SideInfoMethod::ALL.into_iter().find(|m| m.name() == name.to_ascii_lowercase()).ok_or_else(|| {
+            Error::Config(format!(
+                "unknown side-info method '{name}', expected one of none, scale, rotation, scale_rotation, affine"
+            ))
+        })
     }
 }
 

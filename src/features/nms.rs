@@ -39,10 +39,16 @@ pub fn radius_nms(points: &[[f32; 2]], responses: &[f32], radius: f32) -> Result
         ));
     }
     if let Some(i) = points.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
-        return Err(Error::invalid("radius_nms points", format!("point #{i} is {:?}, expected finite x, y", points[i])));
+        return Err(Error::invalid(
+            "radius_nms points",
+            format!("point #{i} is {:?}, expected finite x, y", points[i]),
+        ));
     }
     if let Some(i) = responses.iter().position(|r| !r.is_finite()) {
-        return Err(Error::invalid("radius_nms responses", format!("response #{i} is {}, expected finite", responses[i])));
+        return Err(Error::invalid(
+            "radius_nms responses",
+            format!("response #{i} is {}, expected finite", responses[i]),
+        ));
     }
     if !radius.is_finite() {
         return Err(Error::invalid("radius_nms radius", format!("{radius}, expected a finite number")));

@@ -31,16 +31,21 @@ fn check(x0: &[Point], x1: &[Point]) -> Result<()> {
     Ok(())
 }
 
+/// The algebraic error `e = x̃1ᵀ F x̃0`, the epipolar line `l = F x̃0` in image 1 and `lt = Fᵀ x̃1`
+/// in image 0.
+fn epipolar_terms(f: &Mat3, a: &Point, b: &Point) -> (f64, [f64; 3], [f64; 3]) {
+    let l = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
+    let lt = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
+    (b[0] * l[0] + b[1] * l[1] + l[2], l, lt)
+}
+
 /// Symmetric epipolar distance per correspondence (kornia `symmetrical_epipolar_distance`).
 /// `x0` are kornia's `pts1`, `x1` its `pts2`; `f` maps `x̃1ᵀ F x̃0 = 0`. Shape: `N` → `N`.
 pub fn symmetric_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared: bool) -> Result<Vec<f64>> {
     check(x0, x1)?;
     Ok((0..x0.len())
         .map(|i| {
-            let (a, b) = (&x0[i], &x1[i]);
-            let l = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
-            let lt = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
-            let e = b[0] * l[0] + b[1] * l[1] + l[2];
+            let (e, l, lt) = epipolar_terms(f, &x0[i], &x1[i]);
             let (n1, n2) = (l[0] * l[0] + l[1] * l[1], lt[0] * lt[0] + lt[1] * lt[1]);
             let d = if n1 == 0.0 || n2 == 0.0 { f64::INFINITY } else { e * e * (1.0 / n1 + 1.0 / n2) };
             if squared {
@@ -57,10 +62,7 @@ pub fn sampson_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared: 
     check(x0, x1)?;
     Ok((0..x0.len())
         .map(|i| {
-            let (a, b) = (&x0[i], &x1[i]);
-            let l = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
-            let lt = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
-            let e = b[0] * l[0] + b[1] * l[1] + l[2];
+            let (e, l, lt) = epipolar_terms(f, &x0[i], &x1[i]);
             let den = l[0] * l[0] + l[1] * l[1] + lt[0] * lt[0] + lt[1] * lt[1];
             let d = if den == 0.0 { f64::INFINITY } else { e * e / den };
             if squared {

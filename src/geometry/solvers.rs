@@ -304,7 +304,11 @@ const MONO_MUL: [[u8; 20]; 20] = {
     while i < 20 {
         let mut j = 0;
         while j < 20 {
-            let e = [MONOMIALS[i][0] + MONOMIALS[j][0], MONOMIALS[i][1] + MONOMIALS[j][1], MONOMIALS[i][2] + MONOMIALS[j][2]];
+            let e = [
+                MONOMIALS[i][0] + MONOMIALS[j][0],
+                MONOMIALS[i][1] + MONOMIALS[j][1],
+                MONOMIALS[i][2] + MONOMIALS[j][2],
+            ];
             let mut k = 0;
             while k < 20 {
                 if MONOMIALS[k][0] == e[0] && MONOMIALS[k][1] == e[1] && MONOMIALS[k][2] == e[2] {

@@ -106,7 +106,11 @@ impl MatcherConfig {
         }
         if *widths.last().unwrap() != d {
             let key = format!("positional_encoding.encoder.{}.weight", i - 3);
-            return Err(shape_err(&key, format!("({d}, _, 1): the encoder must output D = {d}"), &sd.get(&key).unwrap().shape));
+            return Err(shape_err(
+                &key,
+                format!("({d}, _, 1): the encoder must output D = {d}"),
+                &sd.get(&key).unwrap().shape,
+            ));
         }
         let side_info = SideInfoMethod::from_encoder_input_dim(widths[0]).ok_or_else(|| {
             Error::format(
@@ -193,10 +197,9 @@ impl MatcherConfig {
             match_threshold: hints.match_threshold.or(stored.map(|c| c.match_threshold)).unwrap_or(0.2),
         };
         if let Some(s) = stored {
-            for (what, a, b) in [
-                ("descriptor_dim", s.descriptor_dim, cfg.descriptor_dim),
-                ("num_stages", s.num_stages, cfg.num_stages),
-            ] {
+            for (what, a, b) in
+                [("descriptor_dim", s.descriptor_dim, cfg.descriptor_dim), ("num_stages", s.num_stages, cfg.num_stages)]
+            {
                 if a != b {
                     return Err(Error::format(
                         sd.source.clone(),
@@ -250,11 +253,8 @@ impl MatcherConfig {
     /// Fails on keys this config would not read (as PyTorch's strict `load_state_dict`).
     pub fn check_keys(&self, sd: &StateDict) -> Result<()> {
         let expected = self.expected_keys();
-        let unexpected: Vec<&String> = sd
-            .tensors
-            .keys()
-            .filter(|k| !expected.contains(*k) && !k.ends_with(".num_batches_tracked"))
-            .collect();
+        let unexpected: Vec<&String> =
+            sd.tensors.keys().filter(|k| !expected.contains(*k) && !k.ends_with(".num_batches_tracked")).collect();
         if !unexpected.is_empty() {
             let shown: Vec<_> = unexpected.iter().take(5).map(|s| s.as_str()).collect();
             return Err(Error::format(

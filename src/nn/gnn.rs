@@ -99,9 +99,7 @@ impl<T: Real> AttentionalGnn<T> {
         use_offset: bool,
     ) -> Result<Self> {
         let layers = (0..2 * num_stages)
-            .map(|l| {
-                MessageLayer::load(sd, &format!("attention_gnn.layers.{l}.module"), d, heads, kind, use_offset)
-            })
+            .map(|l| MessageLayer::load(sd, &format!("attention_gnn.layers.{l}.module"), d, heads, kind, use_offset))
             .collect::<Result<_>>()?;
         Ok(AttentionalGnn { layers })
     }

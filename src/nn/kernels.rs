@@ -245,8 +245,7 @@ mod x86 {
     unsafe fn exp2_nonpositive<V: Simd>(x: V) -> V {
         // Adding 1.5·2^23 rounds to the nearest integer in the low mantissa bits.
         const ROUND: f32 = 12_582_912.0;
-        const C: [f32; 6] =
-            [1.000_000_1, 6.931_469_4e-1, 2.402_212e-1, 5.550_713_5e-2, 9.675_541e-3, 1.327_646_7e-3];
+        const C: [f32; 6] = [1.000_000_1, 6.931_469_4e-1, 2.402_212e-1, 5.550_713_5e-2, 9.675_541e-3, 1.327_646_7e-3];
         // Clamp first (NaN stays NaN: `max` returns its second operand then).
         let x = V::max(V::splat(-126.0), x);
         let t = V::add(x, V::splat(ROUND));
@@ -578,9 +577,13 @@ mod tests {
             isas.push(Isa::Avx2);
         }
         // Partial query tiles and panels, key counts off the block sizes, several head widths.
-        for &(d, heads, n, m, tile) in
-            &[(128, 4, 300, 77, 128), (64, 2, 33, 1, 128), (32, 1, 17, 130, 16), (48, 3, 200, 25, 128), (64, 1, 5, 300, 128)]
-        {
+        for &(d, heads, n, m, tile) in &[
+            (128, 4, 300, 77, 128),
+            (64, 2, 33, 1, 128),
+            (32, 1, 17, 130, 16),
+            (48, 3, 200, 25, 128),
+            (64, 1, 5, 300, 128),
+        ] {
             let q = data(d * n, 1, 6.0);
             let k = data(d * m, 2, 6.0);
             let v = data(d * m, 3, 2.0);

@@ -19,8 +19,7 @@ pub(crate) fn matrix_from<T: Real>(sd: &StateDict, key: &str, shape: &[usize]) -
     let t = sd.expect(key, shape)?;
     let rows = shape[0];
     let cols = t.numel() / rows.max(1);
-    Ok(Array2::from_shape_vec((rows, cols), t.data.iter().map(|&v| T::of(v)).collect())
-        .expect("shape checked above"))
+    Ok(Array2::from_shape_vec((rows, cols), t.data.iter().map(|&v| T::of(v)).collect()).expect("shape checked above"))
 }
 
 pub(crate) fn vector_from<T: Real>(sd: &StateDict, key: &str, len: usize) -> Result<Array1<T>> {
@@ -128,9 +127,8 @@ impl<T: Real> BatchNorm<T> {
     /// Loads `{prefix}.{weight, bias, running_mean, running_var}` (each `(channels,)`).
     /// `num_batches_tracked` is not needed in eval mode.
     pub fn load(sd: &StateDict, prefix: &str, channels: usize) -> Result<Self> {
-        let get = |name: &str| -> Result<Vec<f64>> {
-            Ok(sd.expect(&format!("{prefix}.{name}"), &[channels])?.data.clone())
-        };
+        let get =
+            |name: &str| -> Result<Vec<f64>> { Ok(sd.expect(&format!("{prefix}.{name}"), &[channels])?.data.clone()) };
         let (w, b, mean, var) = (get("weight")?, get("bias")?, get("running_mean")?, get("running_var")?);
         if let Some(i) = var.iter().position(|&v| v.is_nan() || v + Self::EPS <= 0.0) {
             return Err(Error::format(

@@ -58,7 +58,8 @@ impl<T: Real> OpenGlue<T> {
         widths.extend(&config.encoder_hidden);
         widths.push(d);
         let positional_encoder = FeedForward::load(sd, "positional_encoding.encoder", &widths)?;
-        let gnn = AttentionalGnn::load(sd, config.num_stages, d, config.num_heads, config.attention, config.use_offset)?;
+        let gnn =
+            AttentionalGnn::load(sd, config.num_stages, d, config.num_heads, config.attention, config.use_offset)?;
         let linear_proj = Conv1x1::load(sd, "linear_proj", d, d)?;
         let mix_alpha = if config.residual {
             let t = sd.expect("mix_coefs", &[d, 1])?;
@@ -144,7 +145,13 @@ impl<T: Real> OpenGlue<T> {
             input[(1, i)] = two * T::of(y as f64) / h1 - T::one();
             let laf = f.lafs[i].map(|row| row.map(|v| T::of(v as f64)));
             side.clear();
-            push_side_info(self.config.side_info, &laf, T::of(f.responses[i] as f64), self.config.log_response, &mut side);
+            push_side_info(
+                self.config.side_info,
+                &laf,
+                T::of(f.responses[i] as f64),
+                self.config.log_response,
+                &mut side,
+            );
             for (r, &v) in side.iter().enumerate() {
                 input[(2 + r, i)] = v;
             }

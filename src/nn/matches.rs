@@ -26,12 +26,7 @@ pub struct Matches {
 impl Matches {
     /// Matched pairs `(i, j)` in increasing `i`.
     pub fn pairs(&self) -> Vec<(usize, usize)> {
-        self.matches0
-            .iter()
-            .enumerate()
-            .filter(|(_, &j)| j >= 0)
-            .map(|(i, &j)| (i, j as usize))
-            .collect()
+        self.matches0.iter().enumerate().filter(|(_, &j)| j >= 0).map(|(i, &j)| (i, j as usize)).collect()
     }
 }
 

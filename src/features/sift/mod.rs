@@ -38,12 +38,20 @@ impl GrayImage {
     /// Checks `pixels.len() == width·height`, `width, height ≥ 1` and finite values.
     pub fn validate(&self, what: &str) -> Result<()> {
         if self.width == 0 || self.height == 0 {
-            return Err(Error::invalid(what, format!("image is {}×{}, expected at least 1×1", self.width, self.height)));
+            return Err(Error::invalid(
+                what,
+                format!("image is {}×{}, expected at least 1×1", self.width, self.height),
+            ));
         }
         if self.width.checked_mul(self.height) != Some(self.pixels.len()) {
             return Err(Error::invalid(
                 what,
-                format!("{} pixels for a {}×{} image, expected width·height", self.pixels.len(), self.width, self.height),
+                format!(
+                    "{} pixels for a {}×{} image, expected width·height",
+                    self.pixels.len(),
+                    self.width,
+                    self.height
+                ),
             ));
         }
         if let Some(i) = self.pixels.iter().position(|v| !v.is_finite()) {
@@ -83,7 +91,10 @@ pub fn opencv_detect_and_compute(image: &GrayImage) -> Result<(Vec<opencv::CvKey
 /// The `sift-opencv` flavour (see the module docs). `image` holds 8-bit grey levels as f32.
 pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Features> {
     if !config.nms_diameter.is_finite() {
-        return Err(Error::invalid("sift-opencv nms_diameter", format!("{}, expected a finite number", config.nms_diameter)));
+        return Err(Error::invalid(
+            "sift-opencv nms_diameter",
+            format!("{}, expected a finite number", config.nms_diameter),
+        ));
     }
     image.validate("sift-opencv input image")?;
     let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);

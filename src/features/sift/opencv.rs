@@ -249,8 +249,8 @@ fn adjust_local_extremum(
     let v2 = img.at(c, r) * 2.0;
     let dxx = (img.at(c + 1, r) + img.at(c - 1, r) - v2) * second_deriv_scale;
     let dyy = (img.at(c, r + 1) + img.at(c, r - 1) - v2) * second_deriv_scale;
-    let dxy = (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1))
-        * cross_deriv_scale;
+    let dxy =
+        (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1)) * cross_deriv_scale;
     let tr = dxx + dyy;
     let det = dxx * dyy - dxy * dxy;
     if det <= 0.0 || tr * tr * EDGE_THRESHOLD >= (EDGE_THRESHOLD + 1.0) * (EDGE_THRESHOLD + 1.0) * det {
@@ -480,7 +480,14 @@ fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f3
             let mut rbin = r_rot + half - 0.5;
             let mut cbin = c_rot + half - 0.5;
             let (r, c) = (pt[1] + i, pt[0] + j);
-            if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32 && r > 0 && r < rows - 1 && c > 0 && c < cols - 1)
+            if !(rbin > -1.0
+                && rbin < d as f32
+                && cbin > -1.0
+                && cbin < d as f32
+                && r > 0
+                && r < rows - 1
+                && c > 0
+                && c < cols - 1)
             {
                 continue;
             }

@@ -53,7 +53,8 @@ pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
             "unrecognised weights format: expected safetensors or a PyTorch zip checkpoint (.ckpt/.pth)",
         ));
     };
-    let sd = if sd.tensors.keys().any(|k| k.starts_with(LIGHTNING_PREFIX)) { sd.strip_prefix(LIGHTNING_PREFIX) } else { sd };
+    let sd =
+        if sd.tensors.keys().any(|k| k.starts_with(LIGHTNING_PREFIX)) { sd.strip_prefix(LIGHTNING_PREFIX) } else { sd };
     if sd.tensors.is_empty() {
         return Err(Error::format(source, "the file holds no tensors"));
     }

@@ -59,19 +59,13 @@ impl StateDict {
 
     /// The tensor `key`, which must exist (any shape).
     pub fn require(&self, key: &str) -> Result<&Tensor> {
-        self.tensors.get(key).ok_or_else(|| Error::MissingTensor {
-            source: self.source.clone(),
-            key: key.into(),
-        })
+        self.tensors.get(key).ok_or_else(|| Error::MissingTensor { source: self.source.clone(), key: key.into() })
     }
 
     /// Keep only keys starting with `prefix` and strip it (Lightning stores `superglue.*`).
     pub fn strip_prefix(self, prefix: &str) -> StateDict {
-        let tensors = self
-            .tensors
-            .into_iter()
-            .filter_map(|(k, v)| k.strip_prefix(prefix).map(|s| (s.to_string(), v)))
-            .collect();
+        let tensors =
+            self.tensors.into_iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|s| (s.to_string(), v))).collect();
         StateDict { source: self.source, tensors }
     }
 }

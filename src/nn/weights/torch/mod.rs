@@ -142,18 +142,11 @@ pub fn is_zip(bytes: &[u8]) -> bool {
     zip::looks_like_zip(bytes)
 }
 
-fn find_data_pkl<'a, 'b>(
-    archive: &'b zip::Archive<'a>,
-    source: &str,
-) -> Result<&'b zip::Entry<'a>> {
+fn find_data_pkl<'a, 'b>(archive: &'b zip::Archive<'a>, source: &str) -> Result<&'b zip::Entry<'a>> {
     let candidates: Vec<&zip::Entry> = archive
         .entries
         .iter()
-        .filter(|e| {
-            e.name
-                .strip_suffix("/data.pkl")
-                .is_some_and(|folder| !folder.is_empty() && !folder.contains('/'))
-        })
+        .filter(|e| e.name.strip_suffix("/data.pkl").is_some_and(|folder| !folder.is_empty() && !folder.contains('/')))
         .collect();
     match candidates.as_slice() {
         [one] => Ok(one),
@@ -177,11 +170,7 @@ fn find_data_pkl<'a, 'b>(
 
 /// The value of the last `key` entry of a dict's entries.
 fn last_value(p: &Pickle, entries: &[(ObjId, ObjId)], key: &str) -> Option<ObjId> {
-    entries
-        .iter()
-        .rev()
-        .find(|(k, _)| p.as_str(*k) == Some(key))
-        .map(|&(_, v)| v)
+    entries.iter().rev().find(|(k, _)| p.as_str(*k) == Some(key)).map(|&(_, v)| v)
 }
 
 struct Materialiser<'p, 'a> {
@@ -208,16 +197,12 @@ impl<'p, 'a> Materialiser<'p, 'a> {
             return Ok(b);
         }
         let Object::Storage(s) = self.p.get(id) else {
-            return Err(self.err(format!(
-                "state dict entry '{key}': its storage is not a storage"
-            )));
+            return Err(self.err(format!("state dict entry '{key}': its storage is not a storage")));
         };
         let skey = self.p.as_str(s.key).unwrap_or("");
         let name = format!("{}data/{skey}", self.prefix);
         let entry = self.archive.get(&name).ok_or_else(|| {
-            self.err(format!(
-                "state dict entry '{key}': zip entry '{name}' for storage '{skey}' is missing"
-            ))
+            self.err(format!("state dict entry '{key}': zip entry '{name}' for storage '{skey}' is missing"))
         })?;
         let need = s.numel.checked_mul(s.dtype.size() as u64).ok_or_else(|| {
             self.err(format!(
@@ -250,19 +235,16 @@ impl<'p, 'a> Materialiser<'p, 'a> {
         let stride: Vec<u64> = stride.into_iter().map(|v| v as u64).collect();
         let mut numel: u64 = 1;
         for &d in &size {
-            numel = numel.checked_mul(d).ok_or_else(|| {
-                self.err(format!(
-                    "{what}: size {size:?} has more elements than fit in 64 bits"
-                ))
-            })?;
+            numel = numel
+                .checked_mul(d)
+                .ok_or_else(|| self.err(format!("{what}: size {size:?} has more elements than fit in 64 bits")))?;
         }
         let cost = numel.saturating_add(size.len() as u64 + 1);
         if cost > self.budget as u64 {
             return Err(self.err(format!(
                 "{what}: size {size:?} ({numel} elements) exceeds what a {}-byte file may expand to \
                  (at most {} more elements)",
-                self.input_len,
-                self.budget
+                self.input_len, self.budget
             )));
         }
         self.budget -= cost as usize;
@@ -278,9 +260,7 @@ impl<'p, 'a> Materialiser<'p, 'a> {
                 last = (d - 1)
                     .checked_mul(s)
                     .and_then(|x| last.checked_add(x))
-                    .ok_or_else(|| {
-                        self.err(format!("{what}: strides {stride:?} overflow 64 bits"))
-                    })?;
+                    .ok_or_else(|| self.err(format!("{what}: strides {stride:?} overflow 64 bits")))?;
             }
             if last >= capacity {
                 return Err(self.err(format!(
@@ -292,30 +272,14 @@ impl<'p, 'a> Materialiser<'p, 'a> {
             }
         }
         let shape: Vec<usize> = size.iter().map(|&d| d as usize).collect();
-        let values = gather(
-            data,
-            meta.dtype,
-            self.big_endian,
-            meta.offset,
-            &size,
-            &stride,
-            numel as usize,
-        );
+        let values = gather(data, meta.dtype, self.big_endian, meta.offset, &size, &stride, numel as usize);
         Ok(Tensor::new(shape, values))
     }
 }
 
 /// Reads `numel` elements of a strided view in row-major order. The caller has checked that
 /// every index is inside `data`.
-fn gather(
-    data: &[u8],
-    dtype: DType,
-    big: bool,
-    offset: u64,
-    size: &[u64],
-    stride: &[u64],
-    numel: usize,
-) -> Vec<f64> {
+fn gather(data: &[u8], dtype: DType, big: bool, offset: u64, size: &[u64], stride: &[u64], numel: usize) -> Vec<f64> {
     fn run<const N: usize>(
         data: &[u8],
         big: bool,
@@ -373,46 +337,22 @@ fn gather(
     }
     match dtype {
         DType::F64 => run::<8>(data, big, offset, size, stride, numel, f64::from_le_bytes),
-        DType::F32 => run::<4>(data, big, offset, size, stride, numel, |b| {
-            f32::from_le_bytes(b) as f64
-        }),
-        DType::F16 => run::<2>(data, big, offset, size, stride, numel, |b| {
-            f16_to_f64(u16::from_le_bytes(b))
-        }),
+        DType::F32 => run::<4>(data, big, offset, size, stride, numel, |b| f32::from_le_bytes(b) as f64),
+        DType::F16 => run::<2>(data, big, offset, size, stride, numel, |b| f16_to_f64(u16::from_le_bytes(b))),
         DType::BF16 => run::<2>(data, big, offset, size, stride, numel, |b| {
             f32::from_bits((u16::from_le_bytes(b) as u32) << 16) as f64
         }),
-        DType::F8E4M3FN => run::<1>(data, big, offset, size, stride, numel, |b| {
-            f8e4m3fn_to_f64(b[0])
-        }),
-        DType::F8E5M2 => run::<1>(data, big, offset, size, stride, numel, |b| {
-            f16_to_f64((b[0] as u16) << 8)
-        }),
-        DType::I64 => run::<8>(data, big, offset, size, stride, numel, |b| {
-            i64::from_le_bytes(b) as f64
-        }),
-        DType::I32 => run::<4>(data, big, offset, size, stride, numel, |b| {
-            i32::from_le_bytes(b) as f64
-        }),
-        DType::I16 => run::<2>(data, big, offset, size, stride, numel, |b| {
-            i16::from_le_bytes(b) as f64
-        }),
-        DType::I8 => run::<1>(data, big, offset, size, stride, numel, |b| {
-            b[0] as i8 as f64
-        }),
-        DType::U64 => run::<8>(data, big, offset, size, stride, numel, |b| {
-            u64::from_le_bytes(b) as f64
-        }),
-        DType::U32 => run::<4>(data, big, offset, size, stride, numel, |b| {
-            u32::from_le_bytes(b) as f64
-        }),
-        DType::U16 => run::<2>(data, big, offset, size, stride, numel, |b| {
-            u16::from_le_bytes(b) as f64
-        }),
+        DType::F8E4M3FN => run::<1>(data, big, offset, size, stride, numel, |b| f8e4m3fn_to_f64(b[0])),
+        DType::F8E5M2 => run::<1>(data, big, offset, size, stride, numel, |b| f16_to_f64((b[0] as u16) << 8)),
+        DType::I64 => run::<8>(data, big, offset, size, stride, numel, |b| i64::from_le_bytes(b) as f64),
+        DType::I32 => run::<4>(data, big, offset, size, stride, numel, |b| i32::from_le_bytes(b) as f64),
+        DType::I16 => run::<2>(data, big, offset, size, stride, numel, |b| i16::from_le_bytes(b) as f64),
+        DType::I8 => run::<1>(data, big, offset, size, stride, numel, |b| b[0] as i8 as f64),
+        DType::U64 => run::<8>(data, big, offset, size, stride, numel, |b| u64::from_le_bytes(b) as f64),
+        DType::U32 => run::<4>(data, big, offset, size, stride, numel, |b| u32::from_le_bytes(b) as f64),
+        DType::U16 => run::<2>(data, big, offset, size, stride, numel, |b| u16::from_le_bytes(b) as f64),
         DType::U8 => run::<1>(data, big, offset, size, stride, numel, |b| b[0] as f64),
-        DType::Bool => run::<1>(data, big, offset, size, stride, numel, |b| {
-            (b[0] != 0) as u8 as f64
-        }),
+        DType::Bool => run::<1>(data, big, offset, size, stride, numel, |b| (b[0] != 0) as u8 as f64),
     }
 }
 

@@ -304,20 +304,12 @@ pub(crate) fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pi
         };
         m.pos += 1;
         match m.step(op) {
-            Ok(Some(root)) => {
-                return Ok(Pickle {
-                    objects: m.objects,
-                    root,
-                })
-            }
+            Ok(Some(root)) => return Ok(Pickle { objects: m.objects, root }),
             Ok(None) => {}
             Err(msg) => {
                 return Err(Error::format(
                     source,
-                    format!(
-                        "{context}: pickle opcode 0x{op:02x} ({}) at byte offset {at}: {msg}",
-                        op_name(op)
-                    ),
+                    format!("{context}: pickle opcode 0x{op:02x} ({}) at byte offset {at}: {msg}", op_name(op)),
                 ))
             }
         }
@@ -430,9 +422,7 @@ impl<'a> Machine<'a> {
     fn take(&mut self, n: u64) -> R<&'a [u8]> {
         let rem = self.remaining();
         if n > rem as u64 {
-            return Err(format!(
-                "argument needs {n} bytes but only {rem} remain in the pickle"
-            ));
+            return Err(format!("argument needs {n} bytes but only {rem} remain in the pickle"));
         }
         let s = &self.data[self.pos..self.pos + n as usize];
         self.pos += n as usize;
@@ -469,9 +459,10 @@ impl<'a> Machine<'a> {
     /// The text argument up to (not including) the next newline.
     fn line(&mut self) -> R<&'a [u8]> {
         let rest = &self.data[self.pos..];
-        let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| {
-            "text argument is not terminated by a newline before the end of the pickle".to_string()
-        })?;
+        let n = rest
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| "text argument is not terminated by a newline before the end of the pickle".to_string())?;
         self.pos += n + 1;
         Ok(&rest[..n])
     }
@@ -534,10 +525,7 @@ impl<'a> Machine<'a> {
     }
 
     fn pop_mark(&mut self) -> R<Vec<ObjId>> {
-        let m = self
-            .marks
-            .pop()
-            .ok_or_else(|| "no MARK on the stack".to_string())?;
+        let m = self.marks.pop().ok_or_else(|| "no MARK on the stack".to_string())?;
         Ok(self.stack.split_off(m))
     }
 
@@ -551,10 +539,7 @@ impl<'a> Machine<'a> {
     }
 
     fn memo_get(&mut self, idx: u64) -> R<()> {
-        let id = *self
-            .memo
-            .get(&idx)
-            .ok_or_else(|| format!("memo entry {idx} is not defined"))?;
+        let id = *self.memo.get(&idx).ok_or_else(|| format!("memo entry {idx} is not defined"))?;
         self.push(id)
     }
 
@@ -569,19 +554,14 @@ impl<'a> Machine<'a> {
             0x80 => {
                 let p = self.u8()?;
                 if p > 5 {
-                    return Err(format!(
-                        "unsupported pickle protocol {p} (0 to 5 are known)"
-                    ));
+                    return Err(format!("unsupported pickle protocol {p} (0 to 5 are known)"));
                 }
             }
             0x95 => {
                 // Frames only group opcodes for buffered reading; the contents parse the same.
                 let n = self.u64()?;
                 if n > self.remaining() as u64 {
-                    return Err(format!(
-                        "frame of {n} bytes but only {} remain",
-                        self.remaining()
-                    ));
+                    return Err(format!("frame of {n} bytes but only {} remain", self.remaining()));
                 }
             }
             b'.' => return Ok(Some(self.pop()?)),
@@ -647,11 +627,8 @@ impl<'a> Machine<'a> {
             }
             b'F' => {
                 let line = self.line()?;
-                let t = std::str::from_utf8(trim(line))
-                    .map_err(|_| "float text is not ASCII".to_string())?;
-                let v: f64 = t
-                    .parse()
-                    .map_err(|_| format!("'{}' is not a float", t.escape_debug()))?;
+                let t = std::str::from_utf8(trim(line)).map_err(|_| "float text is not ASCII".to_string())?;
+                let v: f64 = t.parse().map_err(|_| format!("'{}' is not a float", t.escape_debug()))?;
                 self.push_new(Object::Float(v))?;
             }
             b'G' => {
@@ -703,10 +680,11 @@ impl<'a> Machine<'a> {
                 let n = self.u64()?;
                 self.bytes(n)?;
             }
-            0x97 | 0x98 => return Err(
-                "out-of-band buffers (protocol 5) are not supported; torch.save never writes them"
-                    .to_string(),
-            ),
+            0x97 | 0x98 => {
+                return Err(
+                    "out-of-band buffers (protocol 5) are not supported; torch.save never writes them".to_string()
+                )
+            }
             b']' => self.push_new(Object::List(Vec::new()))?,
             b')' => self.push_new(Object::Tuple(Vec::new()))?,
             b'}' => self.push_new(Object::Dict(Vec::new()))?,
@@ -805,10 +783,7 @@ impl<'a> Machine<'a> {
             0x93 => {
                 let name = self.pop()?;
                 let module = self.pop()?;
-                if !matches!(
-                    (&self.objects[module], &self.objects[name]),
-                    (Object::Str(_), Object::Str(_))
-                ) {
+                if !matches!((&self.objects[module], &self.objects[name]), (Object::Str(_), Object::Str(_))) {
                     return Err(format!(
                         "module and name must be str, found {} and {}",
                         self.kind(module),
@@ -844,9 +819,7 @@ impl<'a> Machine<'a> {
             }
             b'o' => {
                 let items = self.pop_mark()?;
-                let cls = *items
-                    .first()
-                    .ok_or_else(|| "no class between MARK and OBJ".to_string())?;
+                let cls = *items.first().ok_or_else(|| "no class between MARK and OBJ".to_string())?;
                 let o = self.instantiate(cls);
                 self.push_new(o)?;
             }
@@ -922,12 +895,7 @@ impl<'a> Machine<'a> {
         match &mut self.objects[target] {
             Object::Dict(v) => v.extend(items),
             Object::Opaque { .. } => {}
-            o => {
-                return Err(format!(
-                    "item assignment target is a {}, expected a dict",
-                    o.kind()
-                ))
-            }
+            o => return Err(format!("item assignment target is a {}, expected a dict", o.kind())),
         }
         Ok(())
     }
@@ -982,9 +950,7 @@ impl<'a> Machine<'a> {
             None => Callee::Other,
             Some((module, name)) => classify(module, name),
         };
-        let opaque = Made::New(Object::Opaque {
-            class: Some(callable),
-        });
+        let opaque = Made::New(Object::Opaque { class: Some(callable) });
         let n_args = match &self.objects[args] {
             Object::Tuple(v) => Some(v.len()),
             _ => None,
@@ -993,14 +959,10 @@ impl<'a> Machine<'a> {
             Object::Tuple(v) => v[i],
             _ => args,
         };
-        let invalid =
-            |m: String| Made::New(Object::Invalid(format!("{}: {m}", self.qual(callable))));
+        let invalid = |m: String| Made::New(Object::Invalid(format!("{}: {m}", self.qual(callable))));
         let bad_arity = |expected: &str| match n_args {
             Some(n) => invalid(format!("{n} arguments, expected {expected}")),
-            None => invalid(format!(
-                "arguments are a {}, expected a tuple",
-                self.kind(args)
-            )),
+            None => invalid(format!("arguments are a {}, expected a tuple", self.kind(args))),
         };
         Ok(match callee {
             Callee::Other => opaque,
@@ -1029,10 +991,7 @@ impl<'a> Machine<'a> {
             Callee::RebuildParameter(want) => match n_args {
                 Some(n) if n == want => match &self.objects[arg(0)] {
                     Object::Tensor(_) | Object::Invalid(_) => Made::Existing(arg(0)),
-                    o => invalid(format!(
-                        "data argument is a {}, expected a tensor",
-                        o.kind()
-                    )),
+                    o => invalid(format!("data argument is a {}, expected a tensor", o.kind())),
                 },
                 _ => bad_arity(if want == 3 { "3" } else { "4" }),
             },
@@ -1042,9 +1001,7 @@ impl<'a> Machine<'a> {
                     return Ok(bad_arity("4 (func, type, args, state)"));
                 }
                 if depth >= MAX_REBUILD_NESTING {
-                    return Ok(invalid(format!(
-                        "rebuild functions nested more than {MAX_REBUILD_NESTING} deep"
-                    )));
+                    return Ok(invalid(format!("rebuild functions nested more than {MAX_REBUILD_NESTING} deep")));
                 }
                 let (func, inner) = (arg(0), arg(2));
                 let made = self.call(func, inner, depth + 1)?;
@@ -1073,69 +1030,40 @@ impl<'a> Machine<'a> {
 
     /// Validates `(storage, storage_offset, size, stride, requires_grad, hooks, [dtype])`. An
     /// invalid storage argument is passed through as is so that its own message reaches the user.
-    fn rebuild_tensor(
-        &self,
-        a: &[ObjId],
-        v3: bool,
-    ) -> std::result::Result<TensorMeta, RebuildError> {
+    fn rebuild_tensor(&self, a: &[ObjId], v3: bool) -> std::result::Result<TensorMeta, RebuildError> {
         let msg = RebuildError::Msg;
         let storage = a[0];
         let storage_dtype = match &self.objects[storage] {
             Object::Storage(s) => s.dtype,
             Object::Invalid(_) => return Err(RebuildError::Pass(storage)),
-            o => {
-                return Err(msg(format!(
-                    "storage argument is a {}, expected a storage persistent id",
-                    o.kind()
-                )))
-            }
+            o => return Err(msg(format!("storage argument is a {}, expected a storage persistent id", o.kind()))),
         };
         let offset = match self.objects[a[1]] {
             Object::Int(v) if v >= 0 => v as u64,
-            ref o => {
-                return Err(msg(format!(
-                    "storage offset is {}, expected a non-negative int",
-                    describe_int(o)
-                )))
-            }
+            ref o => return Err(msg(format!("storage offset is {}, expected a non-negative int", describe_int(o)))),
         };
         let ndim = self.dims(a[2], "size")?;
         let ndim_stride = self.dims(a[3], "stride")?;
         if ndim != ndim_stride {
-            return Err(msg(format!(
-                "size has {ndim} dimensions but stride has {ndim_stride}"
-            )));
+            return Err(msg(format!("size has {ndim} dimensions but stride has {ndim_stride}")));
         }
         let dtype = if v3 {
             match self.global_name(a[6]) {
-                Some(("torch", n)) => DType::from_torch_name(n)
-                    .ok_or_else(|| msg(format!("unsupported dtype torch.{}", short(n))))?,
-                _ => {
-                    return Err(msg(format!(
-                        "dtype argument is {}, expected a torch dtype global",
-                        self.qual(a[6])
-                    )))
+                Some(("torch", n)) => {
+                    DType::from_torch_name(n).ok_or_else(|| msg(format!("unsupported dtype torch.{}", short(n))))?
                 }
+                _ => return Err(msg(format!("dtype argument is {}, expected a torch dtype global", self.qual(a[6])))),
             }
         } else {
             storage_dtype
         };
-        Ok(TensorMeta {
-            storage,
-            dtype,
-            offset,
-            size: a[2],
-            stride: a[3],
-        })
+        Ok(TensorMeta { storage, dtype, offset, size: a[2], stride: a[3] })
     }
 
     /// Checks that `id` is a tuple of at most MAX_NDIM non-negative ints; returns its length.
     fn dims(&self, id: ObjId, what: &str) -> std::result::Result<usize, RebuildError> {
         let Object::Tuple(items) = &self.objects[id] else {
-            return Err(RebuildError::Msg(format!(
-                "{what} is a {}, expected a tuple",
-                self.kind(id)
-            )));
+            return Err(RebuildError::Msg(format!("{what} is a {}, expected a tuple", self.kind(id))));
         };
         if items.len() > MAX_NDIM {
             return Err(RebuildError::Msg(format!(
@@ -1177,30 +1105,12 @@ impl<'a> Machine<'a> {
         let dtype = match self.global_name(t[1]) {
             Some((m, "UntypedStorage")) if m == "torch" || m == "torch.storage" => DType::U8,
             // torch maps storage classes by name; old files name them under torch.cuda too.
-            Some((m, n)) if m == "torch" || m.starts_with("torch.") => {
-                match DType::from_storage_class(n) {
-                    Some(d) => d,
-                    None => {
-                        return bad(format!(
-                            "unsupported storage type {}.{}",
-                            short(m),
-                            short(n)
-                        ))
-                    }
-                }
-            }
-            Some(_) => {
-                return bad(format!(
-                    "storage type {} is not a torch storage class",
-                    self.qual(t[1])
-                ))
-            }
-            None => {
-                return bad(format!(
-                    "storage type is a {}, expected a global",
-                    self.kind(t[1])
-                ))
-            }
+            Some((m, n)) if m == "torch" || m.starts_with("torch.") => match DType::from_storage_class(n) {
+                Some(d) => d,
+                None => return bad(format!("unsupported storage type {}.{}", short(m), short(n))),
+            },
+            Some(_) => return bad(format!("storage type {} is not a torch storage class", self.qual(t[1]))),
+            None => return bad(format!("storage type is a {}, expected a global", self.kind(t[1]))),
         };
         if !matches!(self.objects[t[2]], Object::Str(_)) {
             return bad(format!("key is a {}, expected a str", self.kind(t[2])));
@@ -1210,18 +1120,9 @@ impl<'a> Machine<'a> {
         }
         let numel = match self.objects[t[4]] {
             Object::Int(v) if v >= 0 => v as u64,
-            ref o => {
-                return bad(format!(
-                    "numel is {}, expected a non-negative int",
-                    describe_int(o)
-                ))
-            }
+            ref o => return bad(format!("numel is {}, expected a non-negative int", describe_int(o))),
         };
-        Object::Storage(Storage {
-            key: t[2],
-            dtype,
-            numel,
-        })
+        Object::Storage(Storage { key: t[2], dtype, numel })
     }
 }
 
@@ -1248,9 +1149,7 @@ fn classify(module: &str, name: &str) -> Callee {
         ("torch._utils", "_rebuild_parameter") => Callee::RebuildParameter(3),
         ("torch._utils", "_rebuild_parameter_with_state") => Callee::RebuildParameter(4),
         ("torch._tensor", "_rebuild_from_type" | "_rebuild_from_type_v2") => Callee::FromType,
-        (m, n) if (m == "torch" || m.starts_with("torch.")) && n.starts_with("_rebuild") => {
-            Callee::UnsupportedRebuild
-        }
+        (m, n) if (m == "torch" || m.starts_with("torch.")) && n.starts_with("_rebuild") => Callee::UnsupportedRebuild,
         _ => Callee::Other,
     }
 }
@@ -1288,30 +1187,19 @@ fn describe_int(o: &Object) -> String {
 
 fn pairs(items: Vec<ObjId>) -> R<Vec<(ObjId, ObjId)>> {
     if items.len() % 2 != 0 {
-        return Err(format!(
-            "odd number of items ({}) for key/value pairs",
-            items.len()
-        ));
+        return Err(format!("odd number of items ({}) for key/value pairs", items.len()));
     }
     Ok(items.chunks_exact(2).map(|c| (c[0], c[1])).collect())
 }
 
 fn trim(b: &[u8]) -> &[u8] {
-    let start = b
-        .iter()
-        .position(|c| !c.is_ascii_whitespace())
-        .unwrap_or(b.len());
-    let end = b
-        .iter()
-        .rposition(|c| !c.is_ascii_whitespace())
-        .map_or(start, |e| e + 1);
+    let start = b.iter().position(|c| !c.is_ascii_whitespace()).unwrap_or(b.len());
+    let end = b.iter().rposition(|c| !c.is_ascii_whitespace()).map_or(start, |e| e + 1);
     &b[start..end]
 }
 
 fn utf8(b: &[u8], what: &str) -> R<String> {
-    std::str::from_utf8(b)
-        .map(str::to_string)
-        .map_err(|_| format!("{what} is not valid UTF-8"))
+    std::str::from_utf8(b).map(str::to_string).map_err(|_| format!("{what} is not valid UTF-8"))
 }
 
 fn str_or_bytes(b: Vec<u8>) -> Object {
@@ -1329,10 +1217,7 @@ fn parse_int(t: &[u8]) -> R<Object> {
         _ => (false, t),
     };
     if digits.is_empty() || !digits.iter().all(u8::is_ascii_digit) {
-        return Err(format!(
-            "'{}' is not a decimal integer",
-            String::from_utf8_lossy(t).escape_debug()
-        ));
+        return Err(format!("'{}' is not a decimal integer", String::from_utf8_lossy(t).escape_debug()));
     }
     let mut v: i128 = 0;
     for &d in digits {
@@ -1348,10 +1233,7 @@ fn parse_int(t: &[u8]) -> R<Object> {
 fn parse_index(line: &[u8]) -> R<u64> {
     match parse_int(trim(line))? {
         Object::Int(v) if v >= 0 => Ok(v as u64),
-        _ => Err(format!(
-            "'{}' is not a valid memo index",
-            String::from_utf8_lossy(line).escape_debug()
-        )),
+        _ => Err(format!("'{}' is not a valid memo index", String::from_utf8_lossy(line).escape_debug())),
     }
 }
 
@@ -1420,10 +1302,7 @@ fn escape_decode(s: &[u8]) -> Vec<u8> {
                 }
                 out.push(v as u8);
             }
-            b'x' if i + 2 <= s.len()
-                && s[i].is_ascii_hexdigit()
-                && s[i + 1].is_ascii_hexdigit() =>
-            {
+            b'x' if i + 2 <= s.len() && s[i].is_ascii_hexdigit() && s[i + 1].is_ascii_hexdigit() => {
                 out.push((hex(s[i]) << 4) | hex(s[i + 1]));
                 i += 2;
             }
@@ -1472,8 +1351,7 @@ fn raw_unicode_escape_decode(s: &[u8]) -> R<String> {
             .filter(|d| d.iter().all(u8::is_ascii_hexdigit))
             .ok_or_else(|| format!("truncated \\{} escape in UNICODE text", s[i] as char))?;
         let v = digits.iter().fold(0u32, |a, &d| (a << 4) | hex(d) as u32);
-        let c = char::from_u32(v)
-            .ok_or_else(|| format!("\\u escape 0x{v:x} is not a Unicode scalar value"))?;
+        let c = char::from_u32(v).ok_or_else(|| format!("\\u escape 0x{v:x} is not a Unicode scalar value"))?;
         out.push(c);
         i += 1 + n;
     }

@@ -95,8 +95,7 @@ fn find_eocd(bytes: &[u8]) -> Option<usize> {
     let first = bytes.len().saturating_sub(EOCD_SEARCH_SPAN);
     (first..=last).rev().find(|&pos| {
         le32(bytes, pos) == Some(EOCD_SIG)
-            && le16(bytes, pos + 20)
-                .is_some_and(|comment| pos + EOCD_LEN + comment as usize <= bytes.len())
+            && le16(bytes, pos + 20).is_some_and(|comment| pos + EOCD_LEN + comment as usize <= bytes.len())
     })
 }
 
@@ -116,8 +115,7 @@ fn read_directory(bytes: &[u8], source: &str) -> Result<Directory> {
     let size32 = le32(bytes, eocd + 12).unwrap_or(0);
     let offset32 = le32(bytes, eocd + 16).unwrap_or(0);
 
-    let has_locator = eocd >= ZIP64_LOCATOR_LEN
-        && le32(bytes, eocd - ZIP64_LOCATOR_LEN) == Some(ZIP64_LOCATOR_SIG);
+    let has_locator = eocd >= ZIP64_LOCATOR_LEN && le32(bytes, eocd - ZIP64_LOCATOR_LEN) == Some(ZIP64_LOCATOR_SIG);
     if has_locator {
         let loc = eocd - ZIP64_LOCATOR_LEN;
         let rec = le64(bytes, loc + 8).unwrap_or(u64::MAX);
@@ -154,11 +152,7 @@ fn read_directory(bytes: &[u8], source: &str) -> Result<Directory> {
             "end-of-central-directory record at byte offset {eocd} needs zip64 values, but no zip64 locator precedes it"
         )));
     }
-    Ok(Directory {
-        entries: entries16 as u64,
-        size: size32 as u64,
-        offset: offset32 as u64,
-    })
+    Ok(Directory { entries: entries16 as u64, size: size32 as u64, offset: offset32 as u64 })
 }
 
 /// Reads the central directory and resolves every entry to its data. Any entry that is not
@@ -191,14 +185,9 @@ pub fn read_archive<'a>(bytes: &'a [u8], source: &str) -> Result<Archive<'a>> {
         pos = entry.next;
         let name = entry.name.clone();
         if by_name.insert(name.clone(), entries.len()).is_some() {
-            return Err(err(format!(
-                "zip entry '{name}' appears twice in the central directory"
-            )));
+            return Err(err(format!("zip entry '{name}' appears twice in the central directory")));
         }
-        entries.push(Entry {
-            name,
-            data: local_data(bytes, &entry, source)?,
-        });
+        entries.push(Entry { name, data: local_data(bytes, &entry, source)? });
     }
     Ok(Archive { entries, by_name })
 }
@@ -215,13 +204,7 @@ struct CentralEntry {
     next: usize,
 }
 
-fn read_central_entry(
-    bytes: &[u8],
-    pos: usize,
-    cd_end: usize,
-    index: u64,
-    source: &str,
-) -> Result<CentralEntry> {
+fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, source: &str) -> Result<CentralEntry> {
     let err = |m: String| Error::format(source, m);
     if pos.checked_add(CENTRAL_MIN_LEN).is_none_or(|e| e > cd_end) {
         return Err(err(format!(
@@ -275,20 +258,14 @@ fn read_central_entry(
                 let mut take = |want: &mut bool, slot: &mut u64, what: &str| -> Result<()> {
                     if *want {
                         *slot = le64(body, p).ok_or_else(|| {
-                            err(format!(
-                                "zip entry '{name}': zip64 extra field too short for the {what}"
-                            ))
+                            err(format!("zip entry '{name}': zip64 extra field too short for the {what}"))
                         })?;
                         p += 8;
                         *want = false;
                     }
                     Ok(())
                 };
-                take(
-                    &mut want_uncompressed,
-                    &mut uncompressed,
-                    "uncompressed size",
-                )?;
+                take(&mut want_uncompressed, &mut uncompressed, "uncompressed size")?;
                 take(&mut want_compressed, &mut compressed, "compressed size")?;
                 take(&mut want_offset, &mut local_offset, "local header offset")?;
                 break;
@@ -302,9 +279,7 @@ fn read_central_entry(
         }
     }
     if disk != 0 && disk != 0xFFFF {
-        return Err(err(format!(
-            "zip entry '{name}': lies on disk {disk}; multi-disk archives are not supported"
-        )));
+        return Err(err(format!("zip entry '{name}': lies on disk {disk}; multi-disk archives are not supported")));
     }
     Ok(CentralEntry {
         name,
@@ -322,9 +297,7 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
     let err = |m: String| Error::format(source, m);
     let name = &e.name;
     if e.flags & 0x0001 != 0 {
-        return Err(err(format!(
-            "zip entry '{name}' is encrypted, which torch never writes"
-        )));
+        return Err(err(format!("zip entry '{name}' is encrypted, which torch never writes")));
     }
     if e.method != 0 {
         let what = match e.method {
@@ -361,9 +334,7 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
     let extra_len = le16(bytes, at + 28).unwrap_or(0) as u64;
     let local_name = span(at as u64 + LOCAL_MIN_LEN as u64, name_len, bytes.len());
     if local_name.is_none_or(|r| bytes[r] != bytes[e.raw_name.clone()]) {
-        return Err(err(format!(
-            "zip entry '{name}': the local header at byte offset {at} names a different entry"
-        )));
+        return Err(err(format!("zip entry '{name}': the local header at byte offset {at} names a different entry")));
     }
     let data_start = at as u64 + LOCAL_MIN_LEN as u64 + name_len + extra_len;
     let data = span(data_start, e.compressed, bytes.len()).ok_or_else(|| {
