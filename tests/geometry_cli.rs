@@ -53,22 +53,12 @@ fn estimate_essential_fundamental_homography() {
     let csv = d.join("corr.csv");
     std::fs::write(&csv, scene_csv(200, 1)).unwrap();
     let out = d.join("E.json");
-    let (ok, err) = run(&[
-        "estimate",
-        "essential",
-        "--input",
-        csv.to_str().unwrap(),
-        "--k0",
-        "800,800,320,240",
-        "--k1",
-        "800,800,320,240",
-        "--threshold",
-        "2",
-        "--seed",
-        "3",
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let k = "800,800,320,240";
+    let essential = |out: &Path| {
+        let args = ["estimate", "essential", "--input", csv.to_str().unwrap(), "--k0", k, "--k1", k];
+        run(&[&args[..], &["--threshold", "2", "--seed", "3", "--output", out.to_str().unwrap()]].concat())
+    };
+    let (ok, err) = essential(&out);
     assert!(ok, "{err}");
     let j = json(&out);
     assert_eq!(j["found"], true);
@@ -81,22 +71,7 @@ fn estimate_essential_fundamental_homography() {
     assert!(j["num_inliers"].as_u64().unwrap() >= 150);
     // deterministic: same seed, same bytes
     let out2 = d.join("E2.json");
-    let (ok, _) = run(&[
-        "estimate",
-        "essential",
-        "--input",
-        csv.to_str().unwrap(),
-        "--k0",
-        "800,800,320,240",
-        "--k1",
-        "800,800,320,240",
-        "--threshold",
-        "2",
-        "--seed",
-        "3",
-        "--output",
-        out2.to_str().unwrap(),
-    ]);
+    let (ok, _) = essential(&out2);
     assert!(ok);
     assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&out2).unwrap());
     for kind in ["fundamental", "homography"] {
