@@ -156,20 +156,14 @@ fn project_checkpoints_read_without_error() {
 
 /// `fixtures/weights/lightning_expected.safetensors` is the matcher checkpoint's state dict
 /// without the `superglue.` prefix (scripts/make_matcher_fixtures.py); `state_dict.pth` holds
-/// the same tensors. Compared exactly when those files are present.
+/// the same tensors. Both are committed fixtures, so a missing file fails the test.
 #[test]
 fn project_checkpoint_matches_its_safetensors_export() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights");
     let (ckpt, st) = (dir.join("lightning.ckpt"), dir.join("lightning_expected.safetensors"));
-    if !ckpt.exists() || !st.exists() {
-        return;
-    }
     let st_bytes = read(&st);
     let expected = safetensors::SafeTensors::deserialize(&st_bytes).unwrap();
-    let mut sources = vec![("superglue.", read(&ckpt))];
-    if dir.join("state_dict.pth").exists() {
-        sources.push(("", read(&dir.join("state_dict.pth"))));
-    }
+    let sources = vec![("superglue.", read(&ckpt)), ("", read(&dir.join("state_dict.pth")))];
     for (prefix, bytes) in sources {
         let sd = read_torch_checkpoint(&bytes, "project").unwrap();
         assert_eq!(sd.tensors.len(), expected.len());
