@@ -1,0 +1,190 @@
+"""Held-out matching quality of an OpenGlue model vs SMNN, the paper's SIFT baseline.
+
+    python scripts/train/eval_quality.py --binary target/release/openglue --weights fixtures/models/default.safetensors \
+        --work /tmp/og-eval --pairs-per-photo 20 --out quality.json
+
+Held-out data (never trained on; see photos.HELD_OUT):
+  * homography pairs: astronaut, coffee, chelsea, ``--pairs-per-photo`` each at 640x480, built by
+    homography_pairs.make_pair with a seed disjoint from the training set's; a match is correct when the
+    true homography maps its keypoint in A to within 3 px of its keypoint in B;
+  * the Middlebury motorcycle stereo pair skimage ships with its disparity map: correct when the right-image
+    keypoint lies within 3 px of (x_left - disparity, y_left); matches on pixels without disparity are left out
+    of both counts.
+Methods (all with 2048 keypoints per image):
+  * ``openglue``: `openglue extract --features sift-opencv` (NMS 9, RootSIFT) + `openglue match-features`
+    (mutual argmax of the log assignment, confidence > threshold; default 0.2, swept for the precision curve);
+  * ``smnn_cv2``: cv2.SIFT_create(nfeatures=2048) with OpenCV's default thresholds, RootSIFT, mutual nearest
+    neighbour + Lowe ratio 0.8 (the paper's SMNN);
+  * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+from safetensors.numpy import load_file
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import photos  # noqa: E402
+from homography_pairs import PairSpec, make_pair, project  # noqa: E402
+
+EVAL_SEED = 777_000_111  # training uses other seeds (make_dataset.py --seed)
+THRESHOLDS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def rootsift(desc: np.ndarray) -> np.ndarray:
+    d = desc / np.maximum(np.abs(desc).sum(1, keepdims=True), 1e-12)
+    return np.sqrt(np.maximum(d, 0))
+
+
+def smnn(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+    """Mutual nearest neighbours passing Lowe's ratio test in both directions -> (K, 2) indices."""
+    if len(d0) < 2 or len(d1) < 2:
+        return np.zeros((0, 2), np.int64)
+    sim = d0 @ d1.T
+    dist = np.sqrt(np.maximum(2 - 2 * sim, 0))
+    nn01 = dist.argmin(1)
+    nn10 = dist.argmin(0)
+    s01 = np.sort(dist, 1)[:, :2]
+    s10 = np.sort(dist, 0)[:2, :].T
+    i = np.arange(len(d0))
+    ok = (nn10[nn01] == i) & (s01[:, 0] < ratio * s01[:, 1]) & (s10[nn01, 0] < ratio * s10[nn01, 1])
+    return np.stack([i[ok], nn01[ok]], 1)
+
+
+def cv2_sift(img_rgb: np.ndarray, n: int = 2048):
+    sift = cv2.SIFT_create(nfeatures=n)
+    kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
+    if desc is None:
+        return np.zeros((0, 2)), np.zeros((0, 128))
+    return np.array([k.pt for k in kps], np.float64), rootsift(desc.astype(np.float64))
+
+
+class Ours:
+    def __init__(self, binary, weights, work, max_keypoints):
+        self.binary, self.weights, self.work, self.k = binary, weights, work, max_keypoints
+
+    def features(self, name, img_rgb):
+        ip = os.path.join(self.work, name + ".png")
+        fp = os.path.join(self.work, name + ".safetensors")
+        cv2.imwrite(ip, cv2.cvtColor(img_rgb, cv2.COLOR_RGB2BGR))
+        subprocess.run([self.binary, "extract", ip, "--features", "sift-opencv", "--max-keypoints", str(self.k),
+                        "--output", fp], check=True, stdout=subprocess.DEVNULL)
+        return fp
+
+    def match(self, f0, f1, tag):
+        out = os.path.join(self.work, tag + ".json")
+        subprocess.run([self.binary, "match-features", "--weights", self.weights, "--features0", f0, "--features1",
+                        f1, "--match-threshold", "0", "--output", out], check=True, stdout=subprocess.DEVNULL)
+        j = json.load(open(out))
+        m0, sc = np.array(j["matches0"]), np.array(j["matching_scores0"])
+        i = np.nonzero(m0 >= 0)[0]
+        return np.stack([i, m0[i]], 1), sc[i]
+
+
+def summarise(correct, total):
+    correct, total = np.array(correct, float), np.array(total, float)
+    return {"pairs": len(correct), "correct_per_pair": float(correct.mean()), "matches_per_pair": float(total.mean()),
+            "precision": float(correct.sum() / max(total.sum(), 1))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--binary", default="target/release/openglue")
+    ap.add_argument("--weights", default="fixtures/models/default.safetensors")
+    ap.add_argument("--work", default="/tmp/og-eval")
+    ap.add_argument("--pairs-per-photo", type=int, default=20)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--px", type=float, default=3.0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    os.makedirs(args.work, exist_ok=True)
+    ours = Ours(args.binary, args.weights, args.work, args.max_keypoints)
+    spec = PairSpec(size=(640, 480))
+
+    rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
+    for pi, name in enumerate(n for n in photos.HELD_OUT if not n.startswith("motorcycle")):
+        photo = photos.load_rgb(name)
+        for i in range(args.pairs_per_photo):
+            rng = np.random.default_rng([EVAL_SEED, pi, i])
+            a, b, h = make_pair(photo, rng, spec)
+            tag = f"{name}_{i:03d}"
+            fa, fb = ours.features(tag + "_a", a), ours.features(tag + "_b", b)
+            ka, kb = load_file(fa)["keypoints"].astype(np.float64), load_file(fb)["keypoints"].astype(np.float64)
+
+            def ok(m, k0, k1):
+                if len(m) == 0:
+                    return np.zeros(0, bool)
+                return np.linalg.norm(project(h, k0[m[:, 0]]) - k1[m[:, 1]], axis=1) <= args.px
+
+            m, sc = ours.match(fa, fb, tag)
+            good = ok(m, ka, kb)
+            for t in THRESHOLDS:
+                keep = sc > t
+                rows["openglue"][t][0].append(int(good[keep].sum()))
+                rows["openglue"][t][1].append(int(keep.sum()))
+            ms = smnn(load_file(fa)["descriptors"].astype(np.float64), load_file(fb)["descriptors"].astype(np.float64))
+            g = ok(ms, ka, kb)
+            rows["smnn_same"][0].append(int(g.sum()))
+            rows["smnn_same"][1].append(len(ms))
+            (ca, da), (cb, db) = cv2_sift(a), cv2_sift(b)
+            mc = smnn(da, db)
+            g = ok(mc, ca, cb)
+            rows["smnn_cv2"][0].append(int(g.sum()))
+            rows["smnn_cv2"][1].append(len(mc))
+            print(f"{tag}: openglue@0.2 {rows['openglue'][0.2][0][-1]}/{rows['openglue'][0.2][1][-1]}  "
+                  f"smnn_cv2 {rows['smnn_cv2'][0][-1]}/{rows['smnn_cv2'][1][-1]}  "
+                  f"smnn_same {rows['smnn_same'][0][-1]}/{rows['smnn_same'][1][-1]}", flush=True)
+    result = {"homography": {
+        "openglue": {f"{t:.1f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
+        "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
+
+    # stereo pair with ground-truth disparity of the left image (Middlebury convention x_right = x_left - d)
+    import skimage.data
+
+    left, right, disp = skimage.data.stereo_motorcycle()
+    fl, fr = ours.features("moto_left", left), ours.features("moto_right", right)
+    kl, kr = load_file(fl)["keypoints"].astype(np.float64), load_file(fr)["keypoints"].astype(np.float64)
+
+    def stereo_ok(m, k0, k1):
+        if len(m) == 0:
+            return np.zeros(0, bool), np.zeros(0, bool)
+        p0, p1 = k0[m[:, 0]], k1[m[:, 1]]
+        r = np.clip(np.round(p0[:, 1]).astype(int), 0, disp.shape[0] - 1)
+        c = np.clip(np.round(p0[:, 0]).astype(int), 0, disp.shape[1] - 1)
+        d = disp[r, c]
+        known = np.isfinite(d)
+        good = known & (np.abs(p1[:, 0] - (p0[:, 0] - np.where(known, d, 0))) <= args.px) & \
+            (np.abs(p1[:, 1] - p0[:, 1]) <= args.px)
+        return good, known
+
+    stereo = {}
+    m, sc = ours.match(fl, fr, "moto")
+    good, known = stereo_ok(m, kl, kr)
+    stereo["openglue"] = {f"{t:.1f}": {"correct": int(good[sc > t].sum()), "with_ground_truth": int(known[sc > t].sum())}
+                          for t in THRESHOLDS}
+    ms = smnn(load_file(fl)["descriptors"].astype(np.float64), load_file(fr)["descriptors"].astype(np.float64))
+    good, known = stereo_ok(ms, kl, kr)
+    stereo["smnn_same"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
+    (cl, dl), (cr, dr) = cv2_sift(left), cv2_sift(right)
+    mc = smnn(dl, dr)
+    good, known = stereo_ok(mc, cl, cr)
+    stereo["smnn_cv2"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
+    result["stereo_motorcycle"] = stereo
+    result["weights"] = args.weights
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        with open(args.out + ".tmp", "w") as f:
+            f.write(text + "\n")
+        os.replace(args.out + ".tmp", args.out)
+
+
+if __name__ == "__main__":
+    main()

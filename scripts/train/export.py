@@ -1,0 +1,40 @@
+"""Export a training checkpoint as the shipped model: state dict -> .pth -> `openglue convert` -> safetensors.
+
+    python scripts/train/export.py --run /work/cache/run1 --binary target/release/openglue \
+        --output fixtures/models/default.safetensors
+
+Also writes ``<output stem>.loss.csv`` (the loss curve) next to the model, and prints the training step.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import tempfile
+
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--binary", default="target/release/openglue")
+    ap.add_argument("--output", default="fixtures/models/default.safetensors")
+    args = ap.parse_args()
+    ck = torch.load(os.path.join(args.run, "checkpoint.pt"), weights_only=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        pth = os.path.join(tmp, "model.pth")
+        torch.save({k: v.detach().float() if v.is_floating_point() else v for k, v in ck["model"].items()}, pth)
+        out_tmp = os.path.join(tmp, "model.safetensors")
+        subprocess.run([args.binary, "convert", pth, "--attention", "softmax", "--heads", "4", "--output", out_tmp],
+                       check=True)
+        shutil.copyfile(out_tmp, args.output + ".tmp")
+        os.replace(args.output + ".tmp", args.output)
+    stem = os.path.splitext(args.output)[0]
+    shutil.copyfile(os.path.join(args.run, "loss.csv"), stem + ".loss.csv")
+    print(f"exported step {ck['step']} to {args.output}")
+
+
+if __name__ == "__main__":
+    main()

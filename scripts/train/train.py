@@ -1,0 +1,218 @@
+"""Train the default OpenGlue model by homography self-supervision on cached Rust-extracted SIFT features.
+
+    python scripts/train/train.py --data /work/cache/train --run /work/cache/run1 --steps 20000
+
+Model: scripts/openglue_reference.py (state-dict keys identical to upstream OpenGlue), D = 128, 4 heads, softmax
+attention, ``--stages`` self+cross stages, residual mix, scale_rotation side info, 20 Sinkhorn iterations.
+Labels (OpenGlue's models/gt_matches_generation.py, with the semantics its comments state):
+  mutual nearest neighbours under the true homography with symmetric reprojection distance <= positive threshold
+  are MATCHED; mutual pairs with distance in (positive, negative] and non-mutual keypoints whose nearest
+  reprojection is within the negative threshold are IGNORED; everything else is UNMATCHED (dustbin).
+  (Upstream writes its IGNORED/UNMATCHED refinements through chained boolean indexing, which assigns to a copy,
+  so there every mutual nearest neighbour ends up MATCHED whatever its distance; we apply the thresholds.)
+Loss (OpenGlue's utils/losses.py criterion): per pair, mean of -log P over matched entries
+  + 0.5 (mean of -log P(i -> dustbin) over unmatched keypoints of A + the same for B); averaged over the batch.
+Optimiser: Adam, linear warm-up then exponential decay, gradient clipping at 10 (upstream's grad_clip).
+
+Checkpoints ``<run>/checkpoint.pt`` every ``--checkpoint-minutes`` (written to a temp file, then renamed) hold the
+model, optimiser, step and RNG state; rerunning the same command resumes. ``<run>/loss.csv`` logs the loss.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+from openglue_reference import OpenGlueReference, side_info_from_features  # noqa: E402
+
+UNMATCHED, IGNORED = -1, -2
+
+
+def load_shards(data_dir: str):
+    shards = sorted(glob.glob(os.path.join(data_dir, "shard_*.npz")))
+    if not shards:
+        raise SystemExit(f"no shard_*.npz in {data_dir}: run make_dataset.py first")
+    parts = [dict(np.load(p)) for p in shards]
+    keys = [k for k in parts[0] if k not in ("size", "photos")]
+    data = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    data["size"] = tuple(int(v) for v in parts[0]["size"])
+    return data, len(shards)
+
+
+def project(h: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """h (3, 3), xy (N, 2) -> (N, 2)."""
+    p = xy @ h[:2, :2].T + h[:2, 2]
+    w = xy @ h[2, :2] + h[2, 2]
+    return p / w[:, None]
+
+
+def ground_truth(k0: torch.Tensor, k1: torch.Tensor, h01: torch.Tensor, pos: float, neg: float):
+    """k0 (M, 2), k1 (N, 2) pixels, h01 maps 0 -> 1. Returns gt0 (M,), gt1 (N,) with index / -1 / -2."""
+    d01 = torch.cdist(project(h01, k0), k1)  # M x N
+    d10 = torch.cdist(project(torch.linalg.inv(h01), k1), k0)  # N x M
+    min0, nn0 = d01.min(1)
+    min1, nn1 = d10.min(1)
+    m, n = len(k0), len(k1)
+    mutual0 = nn1[nn0] == torch.arange(m)
+    mutual1 = nn0[nn1] == torch.arange(n)
+    gt0 = torch.full((m,), UNMATCHED, dtype=torch.long)
+    gt1 = torch.full((n,), UNMATCHED, dtype=torch.long)
+    # symmetric distance of a mutual pair (i, nn0[i])
+    sym0 = 0.5 * (min0 + min1[nn0])
+    sym1 = 0.5 * (min1 + min0[nn1])
+    gt0[mutual0 & (sym0 <= pos)] = nn0[mutual0 & (sym0 <= pos)]
+    gt1[mutual1 & (sym1 <= pos)] = nn1[mutual1 & (sym1 <= pos)]
+    gt0[mutual0 & (sym0 > pos) & (sym0 <= neg)] = IGNORED
+    gt1[mutual1 & (sym1 > pos) & (sym1 <= neg)] = IGNORED
+    gt0[~mutual0 & (min0 <= neg)] = IGNORED
+    gt1[~mutual1 & (min1 <= neg)] = IGNORED
+    return gt0, gt1
+
+
+def nll(log_p: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor) -> torch.Tensor:
+    """log_p (M+1, N+1) log assignment of one pair."""
+    m, n = len(gt0), len(gt1)
+    loss = log_p.new_zeros(())
+    i = torch.nonzero(gt0 >= 0).squeeze(1)
+    if len(i):
+        loss = loss - log_p[i, gt0[i]].mean()
+    u0 = torch.nonzero(gt0 == UNMATCHED).squeeze(1)
+    u1 = torch.nonzero(gt1 == UNMATCHED).squeeze(1)
+    if len(u0):
+        loss = loss - 0.5 * log_p[u0, n].mean()
+    if len(u1):
+        loss = loss - 0.5 * log_p[m, u1].mean()
+    return loss
+
+
+def batch_inputs(data, idx, swap, dt=torch.float32):
+    """Stack pairs idx (truncated to the smallest keypoint count among them) into model inputs."""
+    k = int(min(min(data["count0"][i], data["count1"][i]) for i in idx))
+    out = {"kpts": [[], []], "side": [[], []], "desc": [[], []], "h": []}
+    for i, s in zip(idx, swap):
+        sides = (1, 0) if s else (0, 1)
+        h = torch.from_numpy(data["H"][i])
+        out["h"].append(torch.linalg.inv(h) if s else h)
+        for slot, side in enumerate(sides):
+            lafs = torch.from_numpy(data[f"lafs{side}"][i, :k]).to(dt)
+            resp = torch.from_numpy(data[f"resp{side}"][i, :k]).to(dt)
+            out["kpts"][slot].append(lafs[:, :, 2])
+            out["side"][slot].append(side_info_from_features(lafs[None], resp[None], "scale_rotation")[0])
+            out["desc"][slot].append(torch.from_numpy(data[f"desc{side}"][i, :k].astype(np.float32)))
+    for key in ("kpts", "side", "desc"):
+        out[key] = [torch.stack(v) for v in out[key]]
+    return out, k
+
+
+def save_checkpoint(path, model, opt, step, rng_state, extra):
+    tmp = path + ".tmp"
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "rng": rng_state,
+                **extra}, tmp)
+    os.replace(tmp, path)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--stages", type=int, default=6)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--lr-final", type=float, default=5e-5)
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--positive-threshold", type=float, default=3.0)
+    ap.add_argument("--negative-threshold", type=float, default=5.0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.run, exist_ok=True)
+    ckpt_path = os.path.join(args.run, "checkpoint.pt")
+    torch.manual_seed(args.seed)
+    model = OpenGlueReference(descriptor_dim=128, heads=4, num_stages=args.stages, attention="softmax",
+                              residual=True, side_info_method="scale_rotation")
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    step = 0
+    rng = np.random.default_rng(args.seed)
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step = ck["step"]
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed at step {step}", flush=True)
+
+    def lr_at(s):
+        if s < args.warmup:
+            return args.lr * (s + 1) / args.warmup
+        frac = (s - args.warmup) / max(1, args.steps - args.warmup)
+        return args.lr * (args.lr_final / args.lr) ** frac
+
+    data, nshards = load_shards(args.data)
+    size = data["size"]
+    print(f"{len(data['H'])} pairs from {nshards} shards, size {size}", flush=True)
+    log = open(os.path.join(args.run, "loss.csv"), "a", newline="")
+    writer = csv.writer(log)
+    last_ckpt = time.time()
+    t0, seen, run_loss, run_n = time.time(), 0, 0.0, 0
+    model.train()
+    while step < args.steps:
+        if step % 500 == 0:  # pick up shards the dataset builder added meanwhile
+            fresh = len(glob.glob(os.path.join(args.data, "shard_*.npz")))
+            if fresh > nshards:
+                data, nshards = load_shards(args.data)
+                print(f"reloaded: {len(data['H'])} pairs from {nshards} shards", flush=True)
+        idx = rng.integers(len(data["H"]), size=args.batch)
+        swap = rng.random(args.batch) < 0.5
+        inp, k = batch_inputs(data, idx, swap)
+        if k < 64:
+            continue
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        log_p = model(inp["kpts"][0], inp["kpts"][1], inp["side"][0], inp["side"][1], inp["desc"][0],
+                      inp["desc"][1], size, size)
+        losses, matched = [], 0
+        for b in range(args.batch):
+            gt0, gt1 = ground_truth(inp["kpts"][0][b].double(), inp["kpts"][1][b].double(), inp["h"][b],
+                                    args.positive_threshold, args.negative_threshold)
+            matched += int((gt0 >= 0).sum())
+            losses.append(nll(log_p[b], gt0, gt1))
+        loss = torch.stack(losses).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0))
+        opt.step()
+        step += 1
+        seen += args.batch
+        run_loss += float(loss.detach())
+        run_n += 1
+        if step % 25 == 0:
+            el = time.time() - t0
+            writer.writerow([step, f"{run_loss / run_n:.5f}", f"{lr_at(step):.3g}", f"{gnorm:.3f}", k,
+                             matched // args.batch, f"{seen / el * 3600:.0f}"])
+            log.flush()
+            print(f"step {step} loss {run_loss / run_n:.4f} lr {lr_at(step):.2e} |g| {gnorm:.2f} k {k} "
+                  f"matched/pair {matched // args.batch} pairs/h {seen / el * 3600:.0f}", flush=True)
+            run_loss, run_n = 0.0, 0
+        if time.time() - last_ckpt > args.checkpoint_minutes * 60 or step == args.steps:
+            save_checkpoint(ckpt_path, model, opt, step, rng.bit_generator.state,
+                            {"torch_rng": torch.get_rng_state(), "args": vars(args)})
+            last_ckpt = time.time()
+    log.close()
+
+
+if __name__ == "__main__":
+    main()
