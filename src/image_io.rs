@@ -15,7 +15,9 @@
 //!
 //! The result is a [`GrayImage`] of integer grey levels 0..=255 stored as f32, row-major `(H, W)`.
 //! Empty, unrecognised, truncated or corrupt files and images with more than `max_pixels` pixels
-//! (checked from the header, before decoding) are errors naming `source`.
+//! (checked from the header, before decoding) are errors naming `source`. JPEG decoders pad a
+//! truncated entropy-coded stream silently, so a JPEG is first checked to hold an end-of-image
+//! marker after its first frame's scan data ([`check_jpeg_complete`]).
 //!
 //! [`resize_bilinear`] resizes with OpenCV's `INTER_LINEAR` sample positions (destination pixel `d`
 //! samples the source at `(d + 0.5)·(W_src/W_dst) − 0.5`, clamped at the borders, two taps per
@@ -51,6 +53,9 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
     let r = reader()?;
     if r.format().is_none() {
         return Err(err(source, "unrecognised image format, expected PNG, JPEG, PNM or TIFF"));
+    }
+    if r.format() == Some(image::ImageFormat::Jpeg) {
+        check_jpeg_complete(bytes, source)?;
     }
     let (w, h) = r.into_dimensions().map_err(|e| err(source, format!("cannot read the image header: {e}")))?;
     let pixels = w as u64 * h as u64;
@@ -99,6 +104,56 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
         }
     };
     Ok(GrayImage { width: w, height: h, pixels: px })
+}
+
+/// Walks the JPEG marker segments from SOI to the first start-of-scan (skipping APPn segments,
+/// which may hold a complete thumbnail), then requires an EOI marker (`FF D9`) after it; entropy-
+/// coded data cannot contain `FF D9` (0xFF bytes are stuffed as `FF 00`). A truncated file is an
+/// error naming `source`.
+pub fn check_jpeg_complete(bytes: &[u8], source: &str) -> Result<()> {
+    let truncated = || err(source, "truncated JPEG (no end-of-image marker after the scan data)");
+    if bytes.len() < 4 || bytes[0] != 0xFF || bytes[1] != 0xD8 {
+        return Err(err(source, "not a JPEG stream (no start-of-image marker)"));
+    }
+    let mut i = 2;
+    loop {
+        // Fill bytes 0xFF may precede a marker.
+        while i < bytes.len() && bytes[i] == 0xFF && bytes.get(i + 1) == Some(&0xFF) {
+            i += 1;
+        }
+        if i + 1 >= bytes.len() {
+            return Err(truncated());
+        }
+        if bytes[i] != 0xFF {
+            return Err(err(source, format!("corrupt JPEG: expected a marker at byte {i}")));
+        }
+        let marker = bytes[i + 1];
+        i += 2;
+        match marker {
+            0xD8 | 0x01 | 0xD0..=0xD7 => continue,
+            0xD9 => return Err(err(source, "corrupt JPEG: end-of-image before any scan data")),
+            _ => {}
+        }
+        if i + 2 > bytes.len() {
+            return Err(truncated());
+        }
+        let len = u16::from_be_bytes([bytes[i], bytes[i + 1]]) as usize;
+        if len < 2 {
+            return Err(err(source, format!("corrupt JPEG: segment length {len} at byte {i}")));
+        }
+        i += len;
+        if i > bytes.len() {
+            return Err(truncated());
+        }
+        if marker == 0xDA {
+            break;
+        }
+    }
+    if bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]) {
+        Ok(())
+    } else {
+        Err(truncated())
+    }
 }
 
 /// Resizes grey levels to `width × height` (see the module docs); sizes ≥ 1.

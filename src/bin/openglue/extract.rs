@@ -16,20 +16,12 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
-use openglue::features::sift::{sift_opencv, SiftOpencvConfig};
-use openglue::image_io::{decode_gray_opencv, resize_bilinear, DEFAULT_MAX_PIXELS};
+use clap::Args;
+use openglue::image_io::DEFAULT_MAX_PIXELS;
 use openglue::Error;
 
 use crate::common::{check_outputs, read, write_atomic};
-
-#[derive(Clone, Copy, ValueEnum, PartialEq, Debug)]
-pub enum Flavour {
-    /// OpenGlue's OPENCV_SIFT: cv2 SIFT without contrast/edge rejection, NMS, top-k, RootSIFT.
-    SiftOpencv,
-    /// kornia 0.9.2 SIFT as OpenGlue's models/features/sift.py configures it (not available yet).
-    SiftKornia,
-}
+use crate::pipeline::{self, parse_size, ExtractSettings, Flavour};
 
 #[derive(Args)]
 pub struct ExtractArgs {
@@ -55,52 +47,28 @@ pub struct ExtractArgs {
     output: PathBuf,
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let bad = || format!("'{s}' is not a size WxH with W, H ≥ 1 (e.g. 640x480)");
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
-    let w: usize = w.trim().parse().map_err(|_| bad())?;
-    let h: usize = h.trim().parse().map_err(|_| bad())?;
-    if w == 0 || h == 0 {
-        return Err(bad());
-    }
-    Ok((w, h))
-}
-
 pub fn run(a: ExtractArgs) -> Result<(), Error> {
-    if a.features == Flavour::SiftKornia {
-        return Err(Error::Config(
-            "--features sift-kornia is not available in this version; use --features sift-opencv".into(),
-        ));
-    }
+    a.features.check_available()?;
     check_outputs(&[&a.image], &[&a.output])?;
     let source = a.image.display().to_string();
+    let settings = ExtractSettings {
+        flavour: a.features,
+        max_keypoints: a.max_keypoints,
+        nms_diameter: a.nms_diameter,
+        resize: a.resize,
+        max_pixels: a.max_pixels,
+    };
     let bytes = read(&a.image)?;
-    let mut img = decode_gray_opencv(&bytes, &source, a.max_pixels)?;
-    if let Some((w, h)) = a.resize {
-        if (w as u64).saturating_mul(h as u64) > a.max_pixels {
-            return Err(Error::Config(format!(
-                "--resize {w}x{h} is {} pixels, more than --max-pixels {}",
-                w as u128 * h as u128,
-                a.max_pixels
-            )));
-        }
-        img = resize_bilinear(&img, w, h)?;
-    }
-    if img.width < 2 || img.height < 2 {
-        return Err(Error::Io {
-            path: source,
-            message: format!("image is {}×{}, expected at least 2×2 pixels", img.width, img.height),
-        });
-    }
-    let config = SiftOpencvConfig { max_keypoints: a.max_keypoints, nms_diameter: a.nms_diameter, rootsift: true };
-    let features = sift_opencv(&img, &config)?;
+    let img = pipeline::decode(&bytes, &source, &settings)?;
+    let features = pipeline::extract(img, &source, &settings, 0)?.features;
+    let [w, h] = features.image_size;
     let meta = serde_json::json!({
         "features": "sift-opencv",
         "image": source,
         "max_keypoints": a.max_keypoints,
         "nms_diameter": a.nms_diameter,
         "rootsift": true,
-        "image_size": [img.width, img.height],
+        "image_size": [w, h],
     });
     let mut m = HashMap::new();
     m.insert("openglue_extract".to_string(), meta.to_string());

@@ -10,6 +10,11 @@ use std::process::ExitCode;
 mod common;
 mod estimate;
 mod extract;
+mod match_cmd;
+mod match_pairs;
+mod pipeline;
+mod progress;
+mod viz;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use common::{check_outputs, read, write_atomic};
@@ -29,6 +34,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Match two images: features, matcher (embedded default model), MAGSAC++ geometry; JSON out.
+    Match(match_cmd::MatchArgs),
+    /// Match a list of image pairs with cached features, in parallel; resumable; optional metrics.
+    MatchPairs(match_pairs::MatchPairsArgs),
     /// Match two features files with an OpenGlue model and write the matches as JSON.
     MatchFeatures(MatchFeaturesArgs),
     /// Convert a Lightning .ckpt / .pth / safetensors model to safetensors with its full config.
@@ -135,6 +144,8 @@ struct ConvertArgs {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Match(a) => match_cmd::run(a),
+        Command::MatchPairs(a) => match_pairs::run(a),
         Command::MatchFeatures(a) => match_features(a),
         Command::Convert(a) => convert(a),
         Command::Extract(a) => extract::run(a),

@@ -1,0 +1,180 @@
+//! `openglue match`: two images in, matches and verified two-view geometry out.
+//!
+//! ```text
+//! openglue match IMAGE0 IMAGE1 [--weights W] [--features sift-opencv|sift-kornia] [--max-keypoints 2048]
+//!     [--resize WxH|original] [--k0 fx,fy,cx,cy --k1 fx,fy,cx,cy]
+//!     [--geometry essential|fundamental|homography|none] [--threshold PX] [--seed S]
+//!     [--match-threshold 0.2] --output M.json [--viz M.png]
+//! ```
+//!
+//! Decode both images, extract features from both (in parallel under the `parallel` feature), run
+//! the matcher (the embedded default model without `--weights`), fit the geometry with MAGSAC++
+//! (PROSAC-ordered by match confidence) on the matched keypoints in original-image pixels, write
+//! [`MatchResult`] as JSON and optionally the visualisation. Images without keypoints, or without
+//! matches, give a valid empty result (`matches: []`, `found: false`) and exit status 0.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use openglue::image_io::DEFAULT_MAX_PIXELS;
+use openglue::Error;
+
+use crate::common::{check_outputs, read, write_atomic};
+use crate::pipeline::{
+    self, check_model_fits, join, load_model, parse_k, parse_resize, ExtractSettings, Flavour, GeometryArg,
+    GeometrySettings, Resize,
+};
+use crate::viz;
+
+#[derive(Args)]
+pub struct MatchArgs {
+    /// First image (PNG, JPEG, PNM/PGM or TIFF; grey, RGB or RGBA; 8 or 16 bits).
+    image0: PathBuf,
+    /// Second image.
+    image1: PathBuf,
+    /// Model weights (safetensors, Lightning .ckpt or .pth) [default: the embedded default model].
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Feature flavour.
+    #[arg(long, value_enum, default_value = "sift-opencv")]
+    features: Flavour,
+    /// Keep at most N keypoints per image, the strongest by response (0 = all).
+    #[arg(long, default_value_t = 2048)]
+    max_keypoints: usize,
+    /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it).
+    #[arg(long, default_value_t = 9.0, allow_negative_numbers = true)]
+    nms_diameter: f32,
+    /// Resize both images to W×H before extraction, or keep the original size; keypoints are
+    /// always reported in original-image pixels.
+    #[arg(long, value_parser = parse_resize, default_value = "original")]
+    resize: Resize,
+    /// Intrinsics of image 0 `fx,fy,cx,cy` (original-image pixels).
+    #[arg(long)]
+    k0: Option<String>,
+    /// Intrinsics of image 1 `fx,fy,cx,cy`.
+    #[arg(long)]
+    k1: Option<String>,
+    /// Geometry to verify the matches with [default: essential with --k0 and --k1, else fundamental].
+    #[arg(long, value_enum)]
+    geometry: Option<GeometryArg>,
+    /// Maximum inlier residual in pixels (Sampson distance for E/F, transfer error for H).
+    #[arg(long, default_value_t = 1.0)]
+    threshold: f64,
+    /// Seed of the MAGSAC++ sampler.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Confidence a mutual match must exceed [default: the model's stored config, else 0.2].
+    #[arg(long)]
+    match_threshold: Option<f64>,
+    /// Refuse images (and resize targets) with more than P pixels.
+    #[arg(long, default_value_t = DEFAULT_MAX_PIXELS)]
+    max_pixels: u64,
+    /// Output JSON.
+    #[arg(long, short)]
+    output: PathBuf,
+    /// Also draw the matches into this PNG (image 0 left, image 1 right).
+    #[arg(long)]
+    viz: Option<PathBuf>,
+}
+
+/// Resolves the geometry and the intrinsics from the flags.
+pub fn geometry_settings(
+    geometry: Option<GeometryArg>,
+    k0: Option<&str>,
+    k1: Option<&str>,
+    threshold: f64,
+    seed: u64,
+) -> Result<GeometrySettings, Error> {
+    let k = match (k0, k1) {
+        (Some(a), Some(b)) => Some((parse_k(a, "--k0")?, parse_k(b, "--k1")?)),
+        (None, None) => None,
+        _ => return Err(Error::invalid("arguments", "--k0 and --k1 must be given together")),
+    };
+    let kind = geometry.unwrap_or(if k.is_some() { GeometryArg::Essential } else { GeometryArg::Fundamental });
+    if kind == GeometryArg::Essential && k.is_none() {
+        return Err(Error::invalid("arguments", "--geometry essential needs both --k0 and --k1 (fx,fy,cx,cy)"));
+    }
+    if !(threshold > 0.0 && threshold.is_finite()) {
+        return Err(Error::invalid("--threshold", format!("{threshold} px, expected a finite value > 0")));
+    }
+    Ok(GeometrySettings { kind, k, threshold, seed })
+}
+
+pub fn run(a: MatchArgs) -> Result<(), Error> {
+    let start = Instant::now();
+    a.features.check_available()?;
+    let mut outputs = vec![a.output.as_path()];
+    if let Some(v) = &a.viz {
+        if v == &a.output {
+            return Err(Error::invalid("arguments", "--viz and --output name the same file"));
+        }
+        outputs.push(v.as_path());
+    }
+    let mut inputs = vec![a.image0.as_path(), a.image1.as_path()];
+    if let Some(w) = &a.weights {
+        inputs.push(w.as_path());
+    }
+    check_outputs(&inputs, &outputs)?;
+    let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), a.threshold, a.seed)?;
+    let settings = ExtractSettings {
+        flavour: a.features,
+        max_keypoints: a.max_keypoints,
+        nms_diameter: a.nms_diameter,
+        resize: a.resize.0,
+        max_pixels: a.max_pixels,
+    };
+    if !settings.nms_diameter.is_finite() {
+        return Err(Error::invalid("--nms-diameter", format!("{}, expected a finite number", a.nms_diameter)));
+    }
+
+    // The model first: a model that does not fit the features fails before any image work.
+    let wbytes = a.weights.as_ref().map(|p| read(p)).transpose()?;
+    let wname = a.weights.as_ref().map(|p| p.display().to_string());
+    let (model, model_name, model_hash) = load_model(wbytes.as_deref().zip(wname.as_deref()), a.match_threshold)?;
+    check_model_fits(&model, &model_name, a.features)?;
+
+    let (s0, s1) = (a.image0.display().to_string(), a.image1.display().to_string());
+    let (b0, b1) = (read(&a.image0)?, read(&a.image1)?);
+    let t = Instant::now();
+    let (g0, g1) = join(|| pipeline::decode(&b0, &s0, &settings), || pipeline::decode(&b1, &s1, &settings));
+    let (g0, g1) = (g0?, g1?);
+    let decode_s = t.elapsed().as_secs_f64();
+    let timed = |g, s: &str| {
+        let t = Instant::now();
+        let r = pipeline::extract(g, s, &settings, 0);
+        (r, t.elapsed().as_secs_f64())
+    };
+    let ((f0, e0), (f1, e1)) = join(|| timed(g0, &s0), || timed(g1, &s1));
+    let (f0, f1) = (f0?, f1?);
+
+    let mut result = pipeline::match_and_verify(&model, (&s0, &s1), &f0, &f1, &geom)?;
+    result.settings = pipeline::settings_json(&settings, &model_name, model_hash, &model, &geom);
+    result.seconds.decode = decode_s;
+    result.seconds.extract0 = e0;
+    result.seconds.extract1 = e1;
+
+    let viz_png = if let Some(path) = &a.viz {
+        let t = Instant::now();
+        let (r0, r1) = join(|| viz::decode_rgb(&b0, &s0), || viz::decode_rgb(&b1, &s1));
+        let img = viz::render(&r0?, &r1?, &result);
+        let png = viz::encode_png(&img, &path.display().to_string())?;
+        result.seconds.viz = Some(t.elapsed().as_secs_f64());
+        Some((path, png))
+    } else {
+        None
+    };
+    result.seconds.total = start.elapsed().as_secs_f64();
+    let mut json = serde_json::to_vec(&result).map_err(|e| Error::format("<json>", e.to_string()))?;
+    json.push(b'\n');
+    if let Some((path, png)) = viz_png {
+        write_atomic(path, &png)?;
+    }
+    write_atomic(&a.output, &json)?;
+    if result.matches.is_empty() {
+        eprintln!("note: no matches ({} and {} keypoints)", result.keypoints0.len(), result.keypoints1.len());
+    } else if !result.found && geom.kind != GeometryArg::None {
+        eprintln!("note: {} matches, but no {} model with enough support", result.num_matches, geom.kind.name());
+    }
+    Ok(())
+}
