@@ -1,6 +1,6 @@
 //! Radius NMS and max-pool NMS: properties (proptest) and small worked examples.
 
-use openglue::features::nms::{maxpool_nms, radius_nms};
+use openglue::features::nms::{maxpool_nms, radius_nms, radius_nms_filtered};
 use proptest::prelude::*;
 
 fn d2(a: [f32; 2], b: [f32; 2]) -> f64 {
@@ -92,6 +92,30 @@ proptest! {
         let a = radius_nms(&pts, &resp, r).unwrap();
         let b: Vec<usize> = radius_nms(&p2, &r2, r).unwrap().into_iter().map(|i| perm[i]).collect();
         prop_assert_eq!(a, b);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    /// The lazily filtered NMS equals NMS on the existing subset, truncated, and asks about each
+    /// point at most once, only about points it would keep.
+    #[test]
+    fn filtered_equals_nms_of_the_subset((pts, resp, r) in cloud(), mask_seed in any::<u64>(), limit in 0usize..40) {
+        let exists = |i: usize| (mask_seed.rotate_left(i as u32 % 64) ^ (i as u64 * 0x9E37_79B9)) % 3 != 0;
+        let subset: Vec<usize> = (0..pts.len()).filter(|&i| exists(i)).collect();
+        let sp: Vec<[f32; 2]> = subset.iter().map(|&i| pts[i]).collect();
+        let sr: Vec<f32> = subset.iter().map(|&i| resp[i]).collect();
+        let mut want: Vec<usize> = radius_nms(&sp, &sr, r).unwrap().into_iter().map(|k| subset[k]).collect();
+        if limit > 0 { want.truncate(limit); }
+        let mut asked = vec![0u32; pts.len()];
+        let got = radius_nms_filtered(&pts, &resp, r, limit, |i| { asked[i] += 1; exists(i) }).unwrap();
+        prop_assert_eq!(&got, &want);
+        prop_assert!(asked.iter().all(|&c| c <= 1));
+        // Every point asked about either was kept or does not exist.
+        for (i, &c) in asked.iter().enumerate() {
+            if c == 1 { prop_assert!(got.contains(&i) || !exists(i)); }
+        }
     }
 }
 

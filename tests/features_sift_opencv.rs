@@ -150,3 +150,32 @@ fn bit_identical_across_thread_counts_and_runs() {
         assert_eq!(bits(&one), bits(&other), "{t} threads");
     }
 }
+
+/// `detect_nms` (orientations only for NMS survivors) equals the full path: all of OpenCV's
+/// keypoints, then radius NMS and the top k — bit for bit, on photographs.
+#[test]
+fn deferred_orientation_nms_equals_full_detection_then_nms() {
+    use openglue::features::nms::radius_nms;
+    use openglue::features::sift::opencv::{build_pyramid, detect, detect_nms};
+    for name in ["camera", "coffee"] {
+        let bytes = std::fs::read(fixtures().join(format!("{name}.png"))).unwrap();
+        let img = decode_gray_opencv(&bytes, name, 1 << 30).unwrap();
+        let pyr = build_pyramid(&img.pixels, img.width, img.height);
+        let all = detect(&pyr);
+        let pts: Vec<[f32; 2]> = all.iter().map(|k| k.pt).collect();
+        let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
+        let key = |k: &openglue::features::sift::opencv::CvKeypoint| {
+            [k.pt[0].to_bits(), k.pt[1].to_bits(), k.size.to_bits(), k.angle.to_bits(), k.response.to_bits()]
+        };
+        for (radius, limit) in [(4.5f32, 2048usize), (4.5, 0), (1.5, 500)] {
+            let mut keep = radius_nms(&pts, &resp, radius).unwrap();
+            if limit > 0 {
+                keep.truncate(limit);
+            }
+            let want: Vec<_> = keep.iter().map(|&i| key(&all[i])).collect();
+            let got: Vec<_> = detect_nms(&pyr, radius, limit).unwrap().iter().map(key).collect();
+            assert!(want.len() > 400, "{name}: only {} keypoints", want.len());
+            assert_eq!(got, want, "{name}, radius {radius}, limit {limit}");
+        }
+    }
+}

@@ -31,6 +31,24 @@ use crate::error::{Error, Result};
 /// (OpenGlue's `nms_diameter / 2`). Returns the indices of the kept points ordered by decreasing
 /// response (ties by increasing index). Errors on length mismatch or non-finite values.
 pub fn radius_nms(points: &[[f32; 2]], responses: &[f32], radius: f32) -> Result<Vec<usize>> {
+    radius_nms_filtered(points, responses, radius, 0, |_| true)
+}
+
+/// [`radius_nms`] of the points for which `exists(i)` holds, stopping after `limit` kept points
+/// (0 = no limit).
+///
+/// `exists` is asked only about points that would be kept (in the visiting order, at most once
+/// each), so a costly property can be computed for the survivors alone: the result equals
+/// `radius_nms` run on the subset `{i : exists(i)}` and truncated to `limit`, because a point that
+/// does not exist suppresses nothing and greedy NMS keeps points in response order.
+pub fn radius_nms_filtered(
+    points: &[[f32; 2]],
+    responses: &[f32],
+    radius: f32,
+    limit: usize,
+    mut exists: impl FnMut(usize) -> bool,
+) -> Result<Vec<usize>> {
+    let limit = if limit == 0 { usize::MAX } else { limit };
     let n = points.len();
     if responses.len() != n {
         return Err(Error::mismatch(
@@ -55,7 +73,7 @@ pub fn radius_nms(points: &[[f32; 2]], responses: &[f32], radius: f32) -> Result
     }
     let order = order_by_response(responses);
     if radius <= 0.0 || n < 2 {
-        return Ok(order);
+        return Ok(order.into_iter().filter(|&i| exists(i)).take(limit).collect());
     }
     let r = radius as f64;
     let r2 = r * r;
@@ -79,7 +97,10 @@ pub fn radius_nms(points: &[[f32; 2]], responses: &[f32], radius: f32) -> Result
     let mut removed = vec![false; n];
     let mut kept = Vec::new();
     for &i in &order {
-        if removed[i] {
+        if kept.len() == limit {
+            break;
+        }
+        if removed[i] || !exists(i) {
             continue;
         }
         kept.push(i);

@@ -24,7 +24,7 @@ pub mod pyramid;
 use crate::error::{Error, Result};
 use crate::features::file::Features;
 use crate::features::laf::laf_from_center_scale_ori;
-use crate::features::nms::radius_nms;
+use crate::features::nms::order_by_response;
 
 /// A grey image: row-major `(height, width)` values, pixel `(x, y)` at `pixels[y·width + x]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -98,22 +98,24 @@ pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Featu
     }
     image.validate("sift-opencv input image")?;
     let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);
-    let all = opencv::detect(&pyr);
-    let pts: Vec<[f32; 2]> = all.iter().map(|k| k.pt).collect();
-    let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
-    let mut keep = radius_nms(&pts, &resp, config.nms_diameter / 2.0)?;
-    if config.max_keypoints > 0 {
-        keep.truncate(config.max_keypoints);
-    }
+    let kps = if config.nms_diameter > 0.0 {
+        // Orientations only for the NMS survivors (equal to the full path, see `detect_nms`).
+        opencv::detect_nms(&pyr, config.nms_diameter / 2.0, config.max_keypoints)?
+    } else {
+        // No NMS: all keypoints by decreasing response (ties in OpenCV's order), then the top k.
+        let all = opencv::detect(&pyr);
+        let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
+        let limit = if config.max_keypoints == 0 { usize::MAX } else { config.max_keypoints };
+        order_by_response(&resp).into_iter().take(limit).map(|i| all[i]).collect()
+    };
     // Descriptors only for the survivors (each descriptor depends on its keypoint alone).
-    let kps: Vec<opencv::CvKeypoint> = keep.iter().map(|&i| all[i]).collect();
     let desc = opencv::describe_all(&pyr, &kps);
     let dim = opencv::DESCRIPTOR_DIM;
-    let mut descriptors = Vec::with_capacity(keep.len() * dim);
+    let mut descriptors = Vec::with_capacity(kps.len() * dim);
     let mut f = Features {
-        keypoints: Vec::with_capacity(keep.len()),
-        lafs: Vec::with_capacity(keep.len()),
-        responses: Vec::with_capacity(keep.len()),
+        keypoints: Vec::with_capacity(kps.len()),
+        lafs: Vec::with_capacity(kps.len()),
+        responses: Vec::with_capacity(kps.len()),
         descriptors: Vec::new(),
         descriptor_dim: dim,
         image_size: [image.width as u32, image.height as u32],

@@ -333,8 +333,19 @@ fn orientation_hist(img: &Plane, x: usize, y: usize, radius: i64, sigma: f32, hi
     maxval
 }
 
-/// Steps 3–6: the keypoints of the pyramid, in OpenCV's final order.
-pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
+/// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
+/// and where its orientation histogram is taken.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    /// The keypoint, `angle = 0` (octave coordinates ×2^o, before the halving of step 6).
+    pub kp: CvKeypoint,
+    /// Integer position (layer, row, column) in its octave after refinement.
+    at: (usize, usize, usize),
+}
+
+/// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response
+/// descending, octave descending; the angle is not known yet).
+pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
     // Work units: (octave, layer, band of 32 rows).
     const ROWS: usize = 32;
     let mut units = Vec::new();
@@ -351,52 +362,95 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
             }
         }
     }
-    let slots: Vec<Mutex<Vec<CvKeypoint>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
+    let slots: Vec<Mutex<Vec<Candidate>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
     for_each_unit(units.len(), |u| {
         let (o, layer, r0, r1) = units[u];
         let dog = &pyr.dog[o];
         let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
         let w = cur.w;
         let mut out = Vec::new();
-        let mut hist = [0f32; ORI_HIST_BINS];
         for r in r0..r1 {
             for c in IMG_BORDER..w - IMG_BORDER {
-                let v = cur.at(c, r);
-                if !is_extremum(v, c, r, cur, prev, next) {
+                if !is_extremum(cur.at(c, r), c, r, cur, prev, next) {
                     continue;
                 }
-                let Some((mut kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) else { continue };
-                let scl_octv = kp.size * 0.5 / (1u32 << o) as f32;
-                let omax = orientation_hist(
-                    &pyr.gauss[o][l1],
-                    c1,
-                    r1_,
-                    round_f32(ORI_RADIUS * scl_octv) as i64,
-                    ORI_SIG_FCTR * scl_octv,
-                    &mut hist,
-                );
-                let mag_thr = omax * ORI_PEAK_RATIO;
-                let n = ORI_HIST_BINS;
-                for j in 0..n {
-                    let l = if j > 0 { j - 1 } else { n - 1 };
-                    let r2 = if j < n - 1 { j + 1 } else { 0 };
-                    if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= mag_thr {
-                        let mut bin = j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
-                        bin = if bin < 0.0 {
-                            n as f32 + bin
-                        } else if bin >= n as f32 {
-                            bin - n as f32
-                        } else {
-                            bin
-                        };
-                        kp.angle = 360.0 - (360.0 / n as f32) * bin;
-                        if (kp.angle - 360.0).abs() < f32::EPSILON {
-                            kp.angle = 0.0;
-                        }
-                        out.push(kp);
-                    }
+                if let Some((kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) {
+                    out.push(Candidate { kp, at: (l1, r1_, c1) });
                 }
             }
+        }
+        *slots[u].lock().unwrap() = out;
+    });
+    let mut cands: Vec<Candidate> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
+    cands.sort_by(|a, b| {
+        let (a, b) = (&a.kp, &b.kp);
+        a.pt[0]
+            .total_cmp(&b.pt[0])
+            .then(a.pt[1].total_cmp(&b.pt[1]))
+            .then(b.size.total_cmp(&a.size))
+            .then(b.response.total_cmp(&a.response))
+            .then(b.packed_octave.cmp(&a.packed_octave))
+    });
+    cands
+}
+
+/// Step 5: the orientations (degrees, OpenCV's convention) candidate `c` produces, in histogram
+/// bin order; empty when its smoothed histogram has no strict local peak.
+pub fn orientations(pyr: &Pyramid, c: &Candidate, angles: &mut Vec<f32>) {
+    angles.clear();
+    let o = c.kp.pyr_octave;
+    let (l1, r1, c1) = c.at;
+    let scl_octv = c.kp.size * 0.5 / (1u32 << o) as f32;
+    let mut hist = [0f32; ORI_HIST_BINS];
+    let omax = orientation_hist(
+        &pyr.gauss[o][l1],
+        c1,
+        r1,
+        round_f32(ORI_RADIUS * scl_octv) as i64,
+        ORI_SIG_FCTR * scl_octv,
+        &mut hist,
+    );
+    let mag_thr = omax * ORI_PEAK_RATIO;
+    let n = ORI_HIST_BINS;
+    for j in 0..n {
+        let l = if j > 0 { j - 1 } else { n - 1 };
+        let r2 = if j < n - 1 { j + 1 } else { 0 };
+        if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= mag_thr {
+            let mut bin = j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
+            bin = if bin < 0.0 {
+                n as f32 + bin
+            } else if bin >= n as f32 {
+                bin - n as f32
+            } else {
+                bin
+            };
+            let mut angle = 360.0 - (360.0 / n as f32) * bin;
+            if (angle - 360.0).abs() < f32::EPSILON {
+                angle = 0.0;
+            }
+            angles.push(angle);
+        }
+    }
+}
+
+/// Step 6's halving: doubled-image coordinates and size to input-image ones.
+fn halve(mut k: CvKeypoint) -> CvKeypoint {
+    k.pt = [k.pt[0] * 0.5, k.pt[1] * 0.5];
+    k.size *= 0.5;
+    k
+}
+
+/// Steps 3–6: the keypoints of the pyramid, in OpenCV's final order.
+pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
+    let cands = detect_candidates(pyr);
+    const CHUNK: usize = 256;
+    let slots: Vec<Mutex<Vec<CvKeypoint>>> = (0..cands.len().div_ceil(CHUNK)).map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(slots.len(), |u| {
+        let mut out = Vec::new();
+        let mut angles = Vec::new();
+        for c in &cands[u * CHUNK..((u + 1) * CHUNK).min(cands.len())] {
+            orientations(pyr, c, &mut angles);
+            out.extend(angles.iter().map(|&angle| CvKeypoint { angle, ..c.kp }));
         }
         *slots[u].lock().unwrap() = out;
     });
@@ -412,11 +466,35 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
             .then(b.packed_octave.cmp(&a.packed_octave))
     });
     kps.dedup_by(|b, a| a.pt == b.pt && a.size == b.size && a.angle == b.angle);
-    for k in &mut kps {
-        k.pt = [k.pt[0] * 0.5, k.pt[1] * 0.5];
-        k.size *= 0.5;
-    }
-    kps
+    kps.into_iter().map(halve).collect()
+}
+
+/// Steps 3–6 followed by greedy radius NMS (radius `> 0`) and the `limit` strongest (0 = all),
+/// with orientations computed only for the keypoints NMS would keep.
+///
+/// Equal to `radius_nms` + truncation on [`detect`]'s output: the copies of one extremum (one per
+/// orientation peak) share position and response, so NMS keeps the first of them in
+/// [`detect`]'s order — the smallest angle — and drops the others; an extremum without any peak
+/// produces no keypoint and so suppresses nothing. Visiting candidates in response order and
+/// asking for the orientations only of those about to be kept gives the same survivors.
+/// (tests/features_sift_opencv.rs checks the equality on photographs.)
+pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::error::Result<Vec<CvKeypoint>> {
+    let cands = detect_candidates(pyr);
+    let pts: Vec<[f32; 2]> = cands.iter().map(|c| halve(c.kp).pt).collect();
+    let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
+    let mut angle_of = vec![0f32; cands.len()];
+    let mut angles = Vec::new();
+    let keep = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |i| {
+        orientations(pyr, &cands[i], &mut angles);
+        match angles.iter().copied().min_by(f32::total_cmp) {
+            Some(a) => {
+                angle_of[i] = a;
+                true
+            }
+            None => false,
+        }
+    })?;
+    Ok(keep.into_iter().map(|i| halve(CvKeypoint { angle: angle_of[i], ..cands[i].kp })).collect())
 }
 
 /// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).
