@@ -556,11 +556,13 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         }
     }
     if failed > 0 {
-        return Err(Error::Config(format!(
-            "{failed} of {} pairs failed (listed in {}); the others are done",
-            pairs.len(),
-            summary_path.display()
-        )));
+        return Err(Error::Io {
+            path: summary_path.display().to_string(),
+            message: format!(
+                "{failed} of {} pairs failed (listed there under \"failures\"); the others are done",
+                pairs.len()
+            ),
+        });
     }
     Ok(())
 }
