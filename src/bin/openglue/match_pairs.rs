@@ -23,7 +23,8 @@
 //!
 //! # Outputs
 //! `<output>/<stemA>_<stemB>_<hash>.json` per pair (the schema of `openglue match`; hash: FNV-1a
-//! of the two paths), written through a rename. A pair whose output exists, parses and records the
+//! of the two paths; `_rot<a><b>` and the rotations in the hash for rotated pairs), written through
+//! a rename. A line that repeats an earlier pair is counted under `duplicates` and not rerun. A pair whose output exists, parses and records the
 //! same settings is skipped (resume). `<output>/summary.json`: counts, `failures` (line, images,
 //! error), and with ground truth `metrics`: mean precision and matching score (squared symmetric
 //! epipolar distance of the normalised matches to the true `E = [t]ₓR` below 5e-4; OpenGlue's
@@ -195,10 +196,15 @@ fn stem(path: &str, max: usize) -> String {
     }
 }
 
-/// The output file name of a pair (see the module docs).
-pub fn output_name(a: &str, b: &str) -> String {
-    let h = fnv1a64(format!("{a}\n{b}").as_bytes());
-    format!("{}_{}_{h:016x}.json", stem(a, 40), stem(b, 40))
+/// The output file name of a pair (see the module docs); rotated pairs are other pairs.
+pub fn output_name(a: &str, b: &str, rot: (u8, u8)) -> String {
+    if rot == (0, 0) {
+        let h = fnv1a64(format!("{a}\n{b}").as_bytes());
+        format!("{}_{}_{h:016x}.json", stem(a, 40), stem(b, 40))
+    } else {
+        let h = fnv1a64(format!("{a}\n{b}\nrot{}{}", rot.0, rot.1).as_bytes());
+        format!("{}_{}_rot{}{}_{h:016x}.json", stem(a, 40), stem(b, 40), rot.0, rot.1)
+    }
 }
 
 #[derive(Serialize)]
@@ -372,16 +378,18 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     // Which pairs are new: outputs that exist, parse and record the same settings are kept.
     let mut seen = BTreeMap::new();
     let mut duplicates = 0;
+    let mut is_duplicate = vec![false; pairs.len()];
     let mut results: Vec<Option<MatchResult>> = vec![None; pairs.len()];
     let mut todo = Vec::new();
     for (idx, p) in pairs.iter().enumerate() {
-        let name = output_name(&p.image0, &p.image1);
+        let rot = p.gt.as_ref().map_or((0, 0), |g| (g.rot0, g.rot1));
+        let name = output_name(&p.image0, &p.image1, rot);
         if seen.insert(name.clone(), idx).is_some() {
             duplicates += 1;
+            is_duplicate[idx] = true;
             continue;
         }
         let expected = pipeline::settings_json(&settings, &model_name, model_hash, &model, &geoms[idx]);
-        let rot = p.gt.as_ref().map_or((0, 0), |g| (g.rot0, g.rot1));
         let expected = serde_json::json!({ "pipeline": expected, "rotation0": rot.0, "rotation1": rot.1 });
         let existing = std::fs::read(a.output.join(&name))
             .ok()
@@ -476,7 +484,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let mut errors = Vec::new();
     let mut essential_only = true;
     let mut with_gt = 0;
-    for (p, r) in pairs.iter().zip(&results) {
+    for ((p, r), _) in pairs.iter().zip(&results).zip(&is_duplicate).filter(|(_, d)| !**d) {
         let Some(gt) = &p.gt else { continue };
         with_gt += 1;
         let Some(r) = r else { continue };
