@@ -135,6 +135,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", default=None,
+                    help="safetensors weights to start from when <run> has no checkpoint (e.g. the shipped "
+                         "fixtures/models/default.safetensors, to continue training on a fresh machine)")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -154,6 +157,16 @@ def main():
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
         print(f"resumed at step {step}", flush=True)
+    elif args.init:
+        from safetensors.torch import load_file
+
+        state = load_file(args.init)
+        own = model.state_dict()
+        missing = sorted(set(own) - set(state))
+        if missing:
+            raise SystemExit(f"{args.init} lacks {missing[:5]}...: not a model of this configuration")
+        model.load_state_dict({k: state[k].to(own[k].dtype) for k in own})
+        print(f"initialised from {args.init} (optimiser state starts fresh)", flush=True)
 
     def lr_at(s):
         if s < args.warmup:
@@ -175,7 +188,10 @@ def main():
             if fresh > nshards:
                 data, nshards = load_shards(args.data)
                 print(f"reloaded: {len(data['H'])} pairs from {nshards} shards", flush=True)
-        idx = rng.integers(len(data["H"]), size=args.batch)
+        # Pairs whose two images both have the full keypoint count (about 92%), so that a batch
+        # needs no truncation; the rest are left out.
+        full = np.nonzero(np.minimum(data["count0"], data["count1"]) >= data["kpts0"].shape[1])[0]
+        idx = full[rng.integers(len(full), size=args.batch)]
         swap = rng.random(args.batch) < 0.5
         inp, k = batch_inputs(data, idx, swap)
         if k < 64:
