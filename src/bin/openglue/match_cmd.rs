@@ -145,7 +145,9 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
         let r = pipeline::extract(g, s, &settings, 0);
         (r, t.elapsed().as_secs_f64())
     };
+    let t = Instant::now();
     let ((f0, e0), (f1, e1)) = join(|| timed(g0, &s0), || timed(g1, &s1));
+    let extract_wall = t.elapsed().as_secs_f64();
     let (f0, f1) = (f0?, f1?);
 
     let mut result = pipeline::match_and_verify(&model, (&s0, &s1), &f0, &f1, &geom)?;
@@ -153,6 +155,7 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     result.seconds.decode = decode_s;
     result.seconds.extract0 = e0;
     result.seconds.extract1 = e1;
+    result.seconds.extract_wall = Some(extract_wall);
 
     let viz_png = if let Some(path) = &a.viz {
         let t = Instant::now();

@@ -133,12 +133,9 @@ impl ImageFeatures {
                 // (x', y') → (w − 1 − y', x').
                 let (mut w, mut h) = (pw as f64, ph as f64); // current (rotated) size
                 for _ in 0..self.rotation % 4 {
-                    // Before this turn the image was h×w (width = current height).
-                    let wb = h;
-                    let (nx, ny) = (wb - 1.0 - y, x);
-                    x = nx;
-                    y = ny;
-                    std::mem::swap(&mut w, &mut h);
+                    // Before this turn the image was h×w: its width is the current height.
+                    (x, y) = (h - 1.0 - y, x);
+                    (w, h) = (h, w);
                 }
                 [((x + 0.5) * sx - 0.5) as f32, ((y + 0.5) * sy - 0.5) as f32]
             })
@@ -183,7 +180,7 @@ pub fn extract(img: GrayImage, source: &str, settings: &ExtractSettings, rotatio
         }
         img = resize_bilinear(&img, w, h)?;
     }
-    if rotation % 4 != 0 {
+    if !rotation.is_multiple_of(4) {
         img = rotate_ccw(&img, rotation);
     }
     if img.width < 2 || img.height < 2 {
@@ -284,6 +281,9 @@ pub struct Seconds {
     pub decode: f64,
     pub extract0: f64,
     pub extract1: f64,
+    /// Wall time of both extractions (they run in parallel under the `parallel` feature).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub extract_wall: Option<f64>,
     #[serde(rename = "match")]
     pub match_: f64,
     pub geometry: f64,

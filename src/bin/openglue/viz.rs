@@ -24,8 +24,8 @@ fn blend(img: &mut RgbImage, x: i64, y: i64, colour: [f32; 3], alpha: f32) {
     }
     let a = alpha.min(1.0);
     let p = img.get_pixel_mut(x as u32, y as u32);
-    for c in 0..3 {
-        p.0[c] = (p.0[c] as f32 * (1.0 - a) + colour[c] * a).round().clamp(0.0, 255.0) as u8;
+    for (v, c) in p.0.iter_mut().zip(colour) {
+        *v = (*v as f32 * (1.0 - a) + c * a).round().clamp(0.0, 255.0) as u8;
     }
 }
 
