@@ -7,10 +7,15 @@ Scenes: 640×480 images, focal length 300–1500 px, random rotation (≤ 15°) 
 (baseline/depth 0.02–0.3), 3D points in a box or near-planar (depth jitter 1%), 300 matches,
 noise 0.3–1.5 px, outliers 10–70% (uniform in image 1). Pose error as OpenGlue/SuperGlue:
 max(rotation error, translation angle error taken as min(a, 180° − a)), degrees; failures = ∞.
-Reports median error, AUC@5/10/20° and the mean wall time per estimate (the Rust time includes
-process start and CSV/JSON I/O, measured as the binary's wall time).
+Reports median error, AUC@5/10/20° and the mean wall time per estimate. openglue-rs is run twice
+on the same scenes with the same seeds (so with identical poses): "openglue-rs batch" is one process
+for all scenes (`openglue estimate --batch`) and its time is the estimator call alone, measured in
+the process (`estimate_ms`, no parsing or I/O), like the Python timings of cv2/PoseLib (which exclude
+the interpreter's start but include the Python↔C++ conversion); "openglue-rs process" spawns the
+binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
 Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--bin target/release/openglue]
+       [--rust-only] [--no-process]
        (build first: cargo build --release)
 """
 import argparse
@@ -102,6 +107,26 @@ def run_rust(binary, K, pts, thr, tmp, seed):
     return np.array(j["R"]), np.array(j["t"]), dt
 
 
+def run_rust_batch(binary, scenes, thr, tmp):
+    src = os.path.join(tmp, "batch.jsonl")
+    dst = os.path.join(tmp, "batch_out.jsonl")
+    with open(src, "w") as f:
+        for s, (K, _, _, pts) in enumerate(scenes):
+            k = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+            f.write(json.dumps({"x0": pts[:, :2].tolist(), "x1": pts[:, 2:].tolist(), "k0": k, "k1": k,
+                                "seed": s}) + "\n")
+    subprocess.run([binary, "estimate", "essential", "--batch", src, "--threshold", str(thr), "--output", dst],
+                   check=True)
+    out = []
+    for line in open(dst):
+        j = json.loads(line)
+        if j["found"]:
+            out.append((np.array(j["R"]), np.array(j["t"]), j["estimate_ms"] / 1000))
+        else:
+            out.append((None, None, j["estimate_ms"] / 1000))
+    return out
+
+
 def run_cv2(K, pts, thr):
     t0 = time.perf_counter()
     E, mask = cv2.findEssentialMat(pts[:, :2], pts[:, 2:], K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=thr)
@@ -126,23 +151,31 @@ def main():
     ap.add_argument("--bin", default="target/release/openglue")
     ap.add_argument("--threshold", type=float, default=2.0, help="pixels, for all three")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rust-only", action="store_true", help="skip cv2 and PoseLib")
+    ap.add_argument("--no-process", action="store_true", help="skip the process-per-scene run of openglue-rs")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
-    res = {"openglue-rs": ([], []), "cv2 USAC_MAGSAC": ([], []), "poselib": ([], [])}
+    scenes = [make_scene(rng, planar=(s % 4 == 3)) for s in range(a.scenes)]
+    methods = ["openglue-rs batch"] + ([] if a.no_process else ["openglue-rs process"])
+    methods += [] if a.rust_only else ["cv2 USAC_MAGSAC", "poselib"]
+    res = {m: ([], []) for m in methods}
     with tempfile.TemporaryDirectory() as tmp:
-        for s in range(a.scenes):
-            K, R, t, pts = make_scene(rng, planar=(s % 4 == 3))
-            for name, fn in [("openglue-rs", lambda: run_rust(a.bin, K, pts, a.threshold, tmp, s)),
-                             ("cv2 USAC_MAGSAC", lambda: run_cv2(K, pts, a.threshold)),
-                             ("poselib", lambda: run_poselib(K, pts, a.threshold))]:
-                Re, te, dt = fn()
+        for (K, R, t, _), (Re, te, dt) in zip(scenes, run_rust_batch(a.bin, scenes, a.threshold, tmp)):
+            res["openglue-rs batch"][0].append(pose_error(R, t, Re, te))
+            res["openglue-rs batch"][1].append(dt)
+        for s, (K, R, t, pts) in enumerate(scenes):
+            runs = {"openglue-rs process": lambda: run_rust(a.bin, K, pts, a.threshold, tmp, s),
+                    "cv2 USAC_MAGSAC": lambda: run_cv2(K, pts, a.threshold),
+                    "poselib": lambda: run_poselib(K, pts, a.threshold)}
+            for name in methods[1:]:
+                Re, te, dt = runs[name]()
                 res[name][0].append(pose_error(R, t, Re, te))
                 res[name][1].append(dt)
     print(f"{a.scenes} scenes (every 4th near-planar), threshold {a.threshold} px")
-    print(f"{'method':18s} {'median err °':>12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'ms/estimate':>12s}")
+    print(f"{'method':20s} {'median err °':>12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'ms/estimate':>12s}")
     for name, (errs, times) in res.items():
         auc = pose_auc(errs, [5, 10, 20])
-        print(f"{name:18s} {np.median(errs):12.3f} {auc[0]:7.3f} {auc[1]:7.3f} {auc[2]:7.3f} {1000*np.mean(times):12.2f}")
+        print(f"{name:20s} {np.median(errs):12.3f} {auc[0]:7.3f} {auc[1]:7.3f} {auc[2]:7.3f} {1000*np.mean(times):12.2f}")
 
 
 if __name__ == "__main__":

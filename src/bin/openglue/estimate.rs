@@ -4,6 +4,7 @@
 //! openglue estimate essential|fundamental|homography --input corr.csv
 //!     [--k0 fx,fy,cx,cy --k1 fx,fy,cx,cy] [--threshold PX] [--confidence C] [--seed S]
 //!     [--max-iterations N] --output E.json
+//! openglue estimate essential|fundamental|homography --batch problems.jsonl [settings] --output results.jsonl
 //! ```
 //!
 //! `corr.csv`: one correspondence `x0,y0,x1,y1` per line, pixels (x right, y down). Blank lines and
@@ -15,6 +16,12 @@
 //! `num_in_front`, `inliers` (one bool per correspondence), `num_inliers`, `score` (MAGSAC++,
 //! `1 / loss`), `loss`, `iterations`, and the settings used. When no model has enough support,
 //! `found` is false and `matrix` is null (exit status 0, with a note on stderr).
+//!
+//! Batch mode (`--batch`, for benchmarks: many problems in one process): one JSON object per line,
+//! `{"x0": [[x, y], …], "x1": [[x, y], …], "k0": [fx, fy, cx, cy], "k1": […], "seed": S}` (`k0`, `k1`
+//! required for essential, `seed` optional, default `--seed`); blank lines are skipped. The output has
+//! one JSON object per problem, in order: `found`, `matrix`, `R`, `t`, `num_inliers`, `iterations` and
+//! `estimate_ms`, the wall time of the estimator call alone (no parsing or I/O).
 
 use std::path::PathBuf;
 
@@ -40,8 +47,11 @@ pub struct EstimateArgs {
     #[arg(value_enum)]
     model: ModelArg,
     /// Correspondences, CSV lines `x0,y0,x1,y1` in pixels.
+    #[arg(long, required_unless_present = "batch", conflicts_with = "batch")]
+    input: Option<PathBuf>,
+    /// Many problems, JSON lines (see the module documentation); the output is JSON lines.
     #[arg(long)]
-    input: PathBuf,
+    batch: Option<PathBuf>,
     /// Intrinsics of image 0 `fx,fy,cx,cy` (required for essential).
     #[arg(long)]
     k0: Option<String>,
@@ -130,13 +140,89 @@ struct Output {
     seed: u64,
 }
 
+#[derive(serde::Deserialize)]
+struct BatchProblem {
+    x0: Vec<Point>,
+    x1: Vec<Point>,
+    k0: Option<[f64; 4]>,
+    k1: Option<[f64; 4]>,
+    seed: Option<u64>,
+}
+
+#[derive(Serialize)]
+struct BatchResult {
+    found: bool,
+    matrix: Option<Mat3>,
+    #[serde(rename = "R")]
+    r: Option<Mat3>,
+    t: Option<[f64; 3]>,
+    num_inliers: usize,
+    iterations: usize,
+    estimate_ms: f64,
+}
+
+fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Result<(), Error> {
+    check_outputs(&[path], &[&a.output])?;
+    let src = path.display().to_string();
+    let bytes = read(path)?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
+    let mut out = String::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |why: String| Error::format(&src, format!("line {}: {why}", i + 1));
+        let p: BatchProblem = serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
+        let k = |v: Option<[f64; 4]>| v.map(|k| magsac::intrinsics(k[0], k[1], k[2], k[3]));
+        let ks = match (kind, k(p.k0), k(p.k1)) {
+            (ModelKind::Essential, Some(k0), Some(k1)) => Some((k0, k1)),
+            (ModelKind::Essential, _, _) => return Err(bad("essential estimation needs k0 and k1".into())),
+            _ => None,
+        };
+        let cfg = MagsacConfig {
+            threshold: a.threshold,
+            confidence: a.confidence,
+            seed: p.seed.unwrap_or(a.seed),
+            max_iterations: a.max_iterations,
+            ..Default::default()
+        };
+        let start = std::time::Instant::now();
+        let est = magsac::estimate(kind, &p.x0, &p.x1, ks.as_ref().map(|(p, q)| (p, q)), &cfg)
+            .map_err(|e| bad(e.to_string()))?;
+        let estimate_ms = start.elapsed().as_secs_f64() * 1e3;
+        let r = match &est {
+            Some(e) => BatchResult {
+                found: true,
+                matrix: Some(e.model),
+                r: e.pose.map(|p| p.0),
+                t: e.pose.map(|p| p.1),
+                num_inliers: e.num_inliers,
+                iterations: e.iterations,
+                estimate_ms,
+            },
+            None => {
+                BatchResult { found: false, matrix: None, r: None, t: None, num_inliers: 0, iterations: 0, estimate_ms }
+            }
+        };
+        out.push_str(&serde_json::to_string(&r).map_err(|e| Error::format("<json>", e.to_string()))?);
+        out.push('\n');
+    }
+    write_atomic(&a.output, out.as_bytes())
+}
+
 pub fn run(a: EstimateArgs) -> Result<(), Error> {
-    check_outputs(&[&a.input], &[&a.output])?;
     let (kind, name) = match a.model {
         ModelArg::Essential => (ModelKind::Essential, "essential"),
         ModelArg::Fundamental => (ModelKind::Fundamental, "fundamental"),
         ModelArg::Homography => (ModelKind::Homography, "homography"),
     };
+    if let Some(b) = &a.batch {
+        return run_batch(&a, b, kind);
+    }
+    let Some(input) = &a.input else {
+        return Err(Error::invalid("arguments", "--input or --batch is required"));
+    };
+    check_outputs(&[input], &[&a.output])?;
     let ks = match (kind, &a.k0, &a.k1) {
         (ModelKind::Essential, Some(k0), Some(k1)) => Some((parse_k(k0, "--k0")?, parse_k(k1, "--k1")?)),
         (ModelKind::Essential, _, _) => {
@@ -144,8 +230,8 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
         }
         _ => None,
     };
-    let src = a.input.display().to_string();
-    let bytes = read(&a.input)?;
+    let src = input.display().to_string();
+    let bytes = read(input)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let (x0, x1) = parse_csv(text, &src)?;
     let m = kind.sample_size();
