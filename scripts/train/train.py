@@ -12,6 +12,9 @@ Labels (OpenGlue's models/gt_matches_generation.py, with the semantics its comme
   so there every mutual nearest neighbour ends up MATCHED whatever its distance; we apply the thresholds.)
 Loss (OpenGlue's utils/losses.py criterion): per pair, mean of -log P over matched entries
   + 0.5 (mean of -log P(i -> dustbin) over unmatched keypoints of A + the same for B); averaged over the batch.
+Initialisation (fresh runs): ``descriptor_init`` — the untrained network matches like mutual nearest neighbours
+of the descriptors (measured: 96% precision, 46% recall of the 3 px ground truth on training pairs), so the few
+steps CPU training affords are spent improving on SMNN rather than rediscovering descriptor matching.
 Optimiser: Adam, linear warm-up then exponential decay, gradient clipping at 10 (upstream's grad_clip).
 
 Checkpoints ``<run>/checkpoint.pt`` every ``--checkpoint-minutes`` (written to a temp file, then renamed) hold the
@@ -113,6 +116,25 @@ def batch_inputs(data, idx, swap, dt=torch.float32):
     return out, k
 
 
+def descriptor_init(model: OpenGlueReference, gain: float, dustbin: float) -> None:
+    """Start as descriptor matching: every message MLP's last conv and the keypoint encoder's last conv are
+    zero (the GNN is the identity, positions are not yet used) and ``linear_proj = gain * I``, so that the
+    initial scores are ``((gain + 1) / 2)^2 cos(d0, d1) / sqrt(D)`` (RootSIFT descriptors have unit L2 norm,
+    sigmoid(mix_coefs = 0) = 1/2) and the untrained model already matches like mutual nearest neighbours,
+    with the dustbin score as the acceptance level. A zero last layer of a residual branch still receives
+    gradients, so every layer trains."""
+    with torch.no_grad():
+        for name, mod in model.named_modules():
+            if name.endswith("module.fc"):
+                mod[-1].weight.zero_()
+                mod[-1].bias.zero_()
+        model.positional_encoding.encoder[-1].weight.zero_()
+        model.positional_encoding.encoder[-1].bias.zero_()
+        model.linear_proj.weight.copy_(gain * torch.eye(model.descriptor_dim)[:, :, None])
+        model.linear_proj.bias.zero_()
+        model.dustbin_score.fill_(dustbin)
+
+
 def save_checkpoint(path, model, opt, step, rng_state, extra):
     tmp = path + ".tmp"
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "rng": rng_state,
@@ -135,6 +157,8 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init-gain", type=float, default=35.0, help="descriptor_init gain (fresh runs)")
+    ap.add_argument("--init-dustbin", type=float, default=22.0, help="descriptor_init dustbin score (fresh runs)")
     ap.add_argument("--init", default=None,
                     help="safetensors weights to start from when <run> has no checkpoint (e.g. the shipped "
                          "fixtures/models/default.safetensors, to continue training on a fresh machine)")
@@ -167,6 +191,9 @@ def main():
             raise SystemExit(f"{args.init} lacks {missing[:5]}...: not a model of this configuration")
         model.load_state_dict({k: state[k].to(own[k].dtype) for k in own})
         print(f"initialised from {args.init} (optimiser state starts fresh)", flush=True)
+    else:
+        descriptor_init(model, args.init_gain, args.init_dustbin)
+        print(f"descriptor initialisation: gain {args.init_gain}, dustbin {args.init_dustbin}", flush=True)
 
     def lr_at(s):
         if s < args.warmup:
