@@ -17,7 +17,14 @@
 //!
 //! Input: a [`GrayImage`] whose values are the 8-bit grey levels 0..=255 (as f32). Output
 //! keypoints are pixel `(x, y)`, pixel centres at integers.
+//!
+//! Flavour `sift-kornia` ([`sift_kornia`]): OpenGlue's `SIFT` (models/features/sift.py), kornia
+//! 0.9.2's DoG detector with `ConvQuadInterp3d(10)` refinement, `LAFOrienter(19)` and
+//! `SIFTDescriptor(41)` RootSIFT, then OpenGlue's `run_nms` (9×9 strict maxima of the signed
+//! response) and top-k ([`kornia`] documents every step). Input: a [`GrayImage`] with values in
+//! [0, 1] (OpenGlue: OpenCV's 8-bit grey / 255).
 
+pub mod kornia;
 pub mod opencv;
 pub mod pyramid;
 
@@ -132,6 +139,47 @@ pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Featu
     }
     f.descriptors = descriptors;
     Ok(f)
+}
+
+/// Parameters of OpenGlue's `SIFT` (models/features/sift.py; config/features_online/sift.yaml
+/// sets `max_keypoints` 1024, the `openglue extract` default is 2048 like `sift-opencv`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SiftKorniaConfig {
+    /// kornia's `num_features` and OpenGlue's final top-k (0 = all detections). Default 2048.
+    pub max_keypoints: usize,
+    /// OpenGlue's NMS window `d × d` in pixels (0 = `perform_nms=False`). Default 9.
+    pub nms_diameter: usize,
+    /// RootSIFT descriptors (else kornia's clipped L2-normalised SIFT). Default true.
+    pub rootsift: bool,
+}
+
+impl Default for SiftKorniaConfig {
+    fn default() -> Self {
+        SiftKorniaConfig { max_keypoints: 2048, nms_diameter: 9, rootsift: true }
+    }
+}
+
+/// The `sift-kornia` flavour (see the module docs and [`kornia`]). `image` holds grey values in
+/// [0, 1] (other finite values are processed as they are).
+pub fn sift_kornia(image: &GrayImage, config: &SiftKorniaConfig) -> Result<Features> {
+    image.validate("sift-kornia input image")?;
+    let plane = kornia::pyramid::Plane { w: image.width, h: image.height, data: image.pixels.clone() };
+    let (dets, slots) = kornia::detect(&plane, config.max_keypoints);
+    let keep: Vec<usize> = if config.nms_diameter > 0 {
+        kornia::detect::openglue_nms(&dets, slots, image.width, image.height, config.nms_diameter, config.max_keypoints)
+    } else {
+        (0..dets.len()).collect()
+    };
+    let upright: Vec<_> = keep.iter().map(|&i| dets[i].laf).collect();
+    let (lafs, descriptors) = kornia::orient_and_describe(&plane, &upright, config.rootsift);
+    Ok(Features {
+        keypoints: lafs.iter().map(|l| [l[0][2], l[1][2]]).collect(),
+        lafs,
+        responses: keep.iter().map(|&i| dets[i].response).collect(),
+        descriptors,
+        descriptor_dim: kornia::describe::DIM,
+        image_size: [image.width as u32, image.height as u32],
+    })
 }
 
 /// RootSIFT (`sqrt(d / ‖d‖₁)`) or L2 normalisation in place; zero vectors stay zero.

@@ -1,0 +1,341 @@
+//! kornia's image filters and its SIFT scale space (`ScalePyramid(3, 1.6, 32, double_image=True)`).
+//!
+//! Planes are row-major `(H, W)` f32 ([`Plane`]); pixel `(x, y)` is column `x`, row `y`, pixel
+//! centres at integer coordinates. All arithmetic is f32 in the order kornia/PyTorch evaluate it on
+//! the CPU, except where noted (sums inside convolutions are accumulated tap by tap, PyTorch's own
+//! order is backend-specific; the difference is rounding, ~1e-7 relative).
+//!
+//! - **Border `'reflect'`** (torch `F.pad(mode="reflect")`, extended periodically by kornia's `_pad`
+//!   beyond one period): `…cb|abcd|cb…` without repeating the edge pixel, i.e. OpenCV's
+//!   `BORDER_REFLECT_101` ([`reflect101`]).
+//! - **ScalePyramid Gaussian kernels** ([`pyramid_kernel`]): size `k = int(8σ + 1)`, made odd by
+//!   `+1`; taps `exp(−0.5·x²/σ²)` at `x = i − k//2`, normalised to sum 1 in f64, rounded to f32.
+//! - **kornia's `get_gaussian_kernel1d`** ([`gaussian_kernel_f32`], used by `gaussian_blur2d` and the
+//!   2D weighting windows): computed in f32: `x = i − k//2` (`+ 0.5` for even `k`), `d = x² − min x²`,
+//!   `g = exp(−d / (2σ²))`, `g / Σg`; the 2D kernel is the outer product `k_y[i]·k_x[j]`.
+//! - **Separable blur** ([`blur_separable`], ScalePyramid's `_blur_fast` and `gaussian_blur2d`):
+//!   horizontal pass, then vertical, each on the reflect-padded plane,
+//!   `out = p[0]·k₀; out += p[t]·k_t` for `t = 1..k` (kornia's `_gaussian_blur2d_cpu` order).
+//! - **Bilinear resize** ([`resize_bilinear`], `F.interpolate(mode="bilinear")`): per axis the scale
+//!   is `(in − 1)/(out − 1)` with `align_corners=True` (source `= scale·d`), else `in/out` (source
+//!   `= scale·(d + ½) − ½`, negative clamped to 0), all in f32; `i₀ = min(⌊src⌋, in − 1)`,
+//!   `λ = clamp(src − i₀, 0, 1)`, `i₁ = min(i₀ + 1, in − 1)`; the value is
+//!   `(p[y₀,x₀]·(1−λx) + p[y₀,x₁]·λx)·(1−λy) + (p[y₁,x₀]·(1−λx) + p[y₁,x₁]·λx)·λy`.
+//! - **`pyrdown`** ([`pyrdown`], the levels of `extract_patches_from_pyramid`): 5×5 binomial blur
+//!   `[1 4 6 4 1]ᵀ[1 4 6 4 1]/256` with reflect border, then bilinear resize to `(⌊H/2⌋, ⌊W/2⌋)`
+//!   with `align_corners=False`.
+//!
+//! **Scale space** ([`ScaleSpace`]): the first level is the input doubled with
+//! `F.interpolate(scale_factor=2, bilinear, align_corners=True)` (so `(2H, 2W)`, source
+//! `d·(H−1)/(2H−1)`), blurred from the assumed input blur 1.0 to σ₀ = 1.6 by
+//! `σ = √(1.6² − 1²)`. Each octave has `3 + 3 = 6` levels of octave-relative blur
+//! `σ_l = 1.6·2^{l/3}`; level `l` is level `l − 1` blurred by `σ_{l−1}·√(2^{2/3} − 1)` (the same
+//! five kernels in every octave). When a kernel is longer than the plane's shorter side, kornia
+//! falls back to `gaussian_blur2d` with the size clamped to the largest odd number ≤ that side
+//! (and the f32 kernel of [`gaussian_kernel_f32`]). The next octave starts from level 3 resized to
+//! `(⌊H/2⌋, ⌊W/2⌋)` with `align_corners=True`; octaves are added while `min(⌊H/2⌋, ⌊W/2⌋) > 32`.
+//! Octave pixel `(u, v)` is input pixel `(u·(W−1)/(W_o−1), v·(H−1)/(H_o−1))`.
+//! The DoG of an octave is `level[l+1] − level[l]`, `l = 0..5`.
+//!
+//! Blurs run in fixed row bands (64 rows), one work unit each, so results do not depend on the
+//! thread count.
+
+pub use crate::features::sift::pyramid::{reflect101, Plane};
+use crate::parallel::{for_each_unit, SharedMut};
+
+/// Levels per octave over which the blur doubles (`n_levels`).
+pub const N_LEVELS: usize = 3;
+/// Levels per octave (`n_levels + extra_levels`).
+pub const OCTAVE_LEVELS: usize = 6;
+/// Initial blur σ₀.
+pub const INIT_SIGMA: f64 = 1.6;
+/// ScalePyramid's `min_size`.
+pub const MIN_SIZE: usize = 32;
+
+/// ScalePyramid's `get_kernel_size`: `int(8σ + 1)`, made odd.
+pub fn kernel_size(sigma: f64) -> usize {
+    let k = (2.0 * 4.0 * sigma + 1.0) as usize;
+    if k.is_multiple_of(2) {
+        k + 1
+    } else {
+        k
+    }
+}
+
+/// ScalePyramid's `_make_gaussian_kernel1d(σ, k)` (f64, normalised, rounded to f32).
+pub fn pyramid_kernel(sigma: f64, ksize: usize) -> Vec<f32> {
+    let half = (ksize / 2) as f64;
+    let taps: Vec<f64> = (0..ksize)
+        .map(|i| {
+            let x = i as f64 - half;
+            (-0.5 * (x * x) / (sigma * sigma)).exp()
+        })
+        .collect();
+    let sum: f64 = taps.iter().sum();
+    taps.iter().map(|t| (t / sum) as f32).collect()
+}
+
+/// kornia's `get_gaussian_kernel1d(k, σ)` computed in f32 (see the module docs).
+pub fn gaussian_kernel_f32(ksize: usize, sigma: f32) -> Vec<f32> {
+    let mean = (ksize / 2) as f32;
+    let mut x: Vec<f32> = (0..ksize).map(|i| i as f32 - mean).collect();
+    if ksize.is_multiple_of(2) {
+        x.iter_mut().for_each(|v| *v += 0.5);
+    }
+    let d2: Vec<f32> = x.iter().map(|v| v * v).collect();
+    let min = d2.iter().cloned().fold(f32::INFINITY, f32::min);
+    let denom = 2.0f32 * (sigma * sigma);
+    let g: Vec<f32> = if denom == 0.0 {
+        d2.iter().map(|&d| if d - min == 0.0 { 1.0 } else { 0.0 }).collect()
+    } else {
+        d2.iter().map(|&d| (-(d - min) / denom).exp()).collect()
+    };
+    let sum: f32 = g.iter().sum();
+    g.iter().map(|v| v / sum).collect()
+}
+
+/// kornia's `get_gaussian_kernel2d((k, k), (σ, σ))`: row-major `(k, k)`, `k_y[i]·k_x[j]`.
+pub fn gaussian_kernel2d_f32(ksize: usize, sigma: f32) -> Vec<f32> {
+    let k = gaussian_kernel_f32(ksize, sigma);
+    let mut out = Vec::with_capacity(ksize * ksize);
+    for &a in &k {
+        for &b in &k {
+            out.push(a * b);
+        }
+    }
+    out
+}
+
+const BAND: usize = 64;
+
+/// Separable blur with reflect border: horizontal kernel `kx`, then vertical `ky` (odd lengths).
+pub fn blur_separable(src: &Plane, kx: &[f32], ky: &[f32]) -> Plane {
+    let (w, h) = (src.w, src.h);
+    let bands = h.div_ceil(BAND);
+    // Horizontal pass.
+    let rx = kx.len() / 2;
+    let xidx: Vec<usize> = (0..w + 2 * rx).map(|i| reflect101(i as isize - rx as isize, w)).collect();
+    let mut tmp = vec![0f32; w * h];
+    let tp = SharedMut(tmp.as_mut_ptr());
+    for_each_unit(bands, |b| {
+        let mut padded = vec![0f32; w + 2 * rx];
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            let row = src.row(y);
+            for (p, &i) in padded.iter_mut().zip(&xidx) {
+                *p = row[i];
+            }
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
+            let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
+            for (o, &p) in out.iter_mut().zip(&padded[..w]) {
+                *o = p * kx[0];
+            }
+            for (t, &kt) in kx.iter().enumerate().skip(1) {
+                for (o, &p) in out.iter_mut().zip(&padded[t..t + w]) {
+                    *o += p * kt;
+                }
+            }
+        }
+    });
+    // Vertical pass.
+    let ry = ky.len() / 2;
+    let mut dst = vec![0f32; w * h];
+    let dp = SharedMut(dst.as_mut_ptr());
+    let tmp = &tmp;
+    for_each_unit(bands, |b| {
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+            for (t, &kt) in ky.iter().enumerate() {
+                let sy = reflect101(y as isize + t as isize - ry as isize, h);
+                let r = &tmp[sy * w..(sy + 1) * w];
+                if t == 0 {
+                    for (o, &p) in out.iter_mut().zip(r) {
+                        *o = p * kt;
+                    }
+                } else {
+                    for (o, &p) in out.iter_mut().zip(r) {
+                        *o += p * kt;
+                    }
+                }
+            }
+        }
+    });
+    Plane { w, h, data: dst }
+}
+
+/// Per destination index along one axis: `(i₀, i₁, 1 − λ, λ)` of PyTorch's linear interpolation.
+fn linear_taps(input: usize, output: usize, align_corners: bool) -> Vec<(usize, usize, f32, f32)> {
+    let scale: f32 = if align_corners {
+        if output > 1 {
+            (input - 1) as f32 / (output - 1) as f32
+        } else {
+            0.0
+        }
+    } else {
+        input as f32 / output as f32
+    };
+    (0..output)
+        .map(|d| {
+            let src = if align_corners {
+                scale * d as f32
+            } else {
+                let s = scale * (d as f32 + 0.5) - 0.5;
+                if s < 0.0 {
+                    0.0
+                } else {
+                    s
+                }
+            };
+            let i0 = (src.floor() as usize).min(input - 1);
+            let lambda = (src - i0 as f32).clamp(0.0, 1.0);
+            let i1 = if i0 < input - 1 { i0 + 1 } else { i0 };
+            (i0, i1, 1.0 - lambda, lambda)
+        })
+        .collect()
+}
+
+/// `F.interpolate(src, size=(oh, ow), mode="bilinear", align_corners)` (see the module docs).
+pub fn resize_bilinear(src: &Plane, ow: usize, oh: usize, align_corners: bool) -> Plane {
+    let xt = linear_taps(src.w, ow, align_corners);
+    let yt = linear_taps(src.h, oh, align_corners);
+    let mut data = vec![0f32; ow * oh];
+    let bands = oh.div_ceil(BAND);
+    let dp = SharedMut(data.as_mut_ptr());
+    for_each_unit(bands, |b| {
+        for (y, &(y0, y1, wy0, wy1)) in yt.iter().enumerate().take(((b + 1) * BAND).min(oh)).skip(b * BAND) {
+            let (r0, r1) = (src.row(y0), src.row(y1));
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND only.
+            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * ow), ow) };
+            for (o, &(x0, x1, wx0, wx1)) in out.iter_mut().zip(&xt) {
+                let t0 = r0[x0] * wx0 + r0[x1] * wx1;
+                let t1 = r1[x0] * wx0 + r1[x1] * wx1;
+                *o = t0 * wy0 + t1 * wy1;
+            }
+        }
+    });
+    Plane { w: ow, h: oh, data }
+}
+
+/// kornia's `pyrdown` (5×5 binomial blur, reflect border, bilinear halving with
+/// `align_corners=False`).
+pub fn pyrdown(src: &Plane) -> Plane {
+    const K: [f32; 5] = [1.0, 4.0, 6.0, 4.0, 1.0];
+    let (w, h) = (src.w, src.h);
+    let xidx: Vec<[usize; 5]> =
+        (0..w).map(|x| std::array::from_fn(|t| reflect101(x as isize + t as isize - 2, w))).collect();
+    let mut blurred = vec![0f32; w * h];
+    let bands = h.div_ceil(BAND);
+    let bp = SharedMut(blurred.as_mut_ptr());
+    for_each_unit(bands, |b| {
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            let rows: [&[f32]; 5] = std::array::from_fn(|t| src.row(reflect101(y as isize + t as isize - 2, h)));
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND only.
+            let out = unsafe { std::slice::from_raw_parts_mut(bp.at(y * w), w) };
+            for (x, o) in out.iter_mut().enumerate() {
+                let xi = &xidx[x];
+                let mut acc = 0f32;
+                for (ty, row) in rows.iter().enumerate() {
+                    for (tx, &xx) in xi.iter().enumerate() {
+                        acc += row[xx] * ((K[ty] * K[tx]) / 256.0);
+                    }
+                }
+                *o = acc;
+            }
+        }
+    });
+    let blurred = Plane { w, h, data: blurred };
+    resize_bilinear(&blurred, w / 2, h / 2, false)
+}
+
+/// Blur of one scale-space step: kornia's `_blur_fast` with the precomputed kernel when it fits
+/// the plane, else `gaussian_blur2d` with the clamped size.
+fn blur_level(src: &Plane, kernel: &[f32], sigma: f64) -> Plane {
+    let min_dim = src.w.min(src.h);
+    if kernel.len() <= min_dim {
+        blur_separable(src, kernel, kernel)
+    } else {
+        let k = if min_dim % 2 == 1 { min_dim } else { min_dim - 1 };
+        let k = gaussian_kernel_f32(k.max(1), sigma as f32);
+        blur_separable(src, &k, &k)
+    }
+}
+
+/// The blur σ and kernel of each step: index 0 is the initial blur (1.0 → 1.6 on the doubled
+/// image), indices 1..=5 the level-to-level blurs.
+pub fn scale_space_kernels() -> Vec<(f64, Vec<f32>)> {
+    let mut out = Vec::with_capacity(OCTAVE_LEVELS);
+    let s0 = (INIT_SIGMA * INIT_SIGMA - 1.0f64).sqrt().max(0.01);
+    out.push((s0, pyramid_kernel(s0, kernel_size(s0))));
+    let step = 2f64.powf(1.0 / N_LEVELS as f64);
+    let mut cur = INIT_SIGMA;
+    for _ in 0..OCTAVE_LEVELS - 1 {
+        let delta = cur * (step * step - 1.0).sqrt();
+        out.push((delta, pyramid_kernel(delta, kernel_size(delta))));
+        cur *= step;
+    }
+    out
+}
+
+/// One octave: its Gaussian levels (empty unless kept) and DoG levels.
+#[derive(Debug, Clone)]
+pub struct Octave {
+    pub levels: Vec<Plane>,
+    pub dog: Vec<Plane>,
+    /// `((W − 1)/(W_o − 1), (H − 1)/(H_o − 1))`: octave pixels to input pixels (f64, as kornia).
+    pub to_image: (f64, f64),
+}
+
+/// Iterator-like builder of kornia's scale space, one octave at a time (so that only one octave's
+/// planes are alive at once).
+pub struct ScaleSpace {
+    kernels: Vec<(f64, Vec<f32>)>,
+    next_first: Option<Plane>,
+    input_w: usize,
+    input_h: usize,
+    keep_levels: bool,
+}
+
+impl ScaleSpace {
+    /// Starts the scale space of `img` (values as given, kornia expects [0, 1]).
+    pub fn new(img: &Plane, keep_levels: bool) -> ScaleSpace {
+        let kernels = scale_space_kernels();
+        let doubled = resize_bilinear(img, img.w * 2, img.h * 2, true);
+        let first = blur_level(&doubled, &kernels[0].1, kernels[0].0);
+        ScaleSpace { kernels, next_first: Some(first), input_w: img.w, input_h: img.h, keep_levels }
+    }
+
+    /// The next octave, or `None` after the last.
+    pub fn next_octave(&mut self) -> Option<Octave> {
+        let first = self.next_first.take()?;
+        let to_image = (
+            (self.input_w as f64 - 1.0) / ((first.w as f64 - 1.0).max(1.0)),
+            (self.input_h as f64 - 1.0) / ((first.h as f64 - 1.0).max(1.0)),
+        );
+        let mut dog = Vec::with_capacity(OCTAVE_LEVELS - 1);
+        let mut levels = Vec::new();
+        let mut prev = first;
+        let mut seed = None;
+        for l in 1..OCTAVE_LEVELS {
+            let (sigma, k) = &self.kernels[l];
+            let cur = blur_level(&prev, k, *sigma);
+            dog.push(Plane { w: cur.w, h: cur.h, data: cur.data.iter().zip(&prev.data).map(|(a, b)| a - b).collect() });
+            if l == N_LEVELS {
+                seed = Some(cur.clone());
+            }
+            if self.keep_levels {
+                levels.push(std::mem::replace(&mut prev, cur));
+            } else {
+                prev = cur;
+            }
+        }
+        if self.keep_levels {
+            levels.push(prev);
+        }
+        let seed = seed.expect("level n_levels exists");
+        let (h2, w2) = (seed.h / 2, seed.w / 2);
+        if h2.min(w2) > MIN_SIZE {
+            self.next_first = Some(resize_bilinear(&seed, w2, h2, true));
+        }
+        Some(Octave { levels, dog, to_image })
+    }
+}
