@@ -103,16 +103,23 @@ def main():
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--px", type=float, default=3.0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--photos", choices=("heldout", "train"), default="heldout",
+                    help="heldout: the quality measurement; train: a validation set from the training photos "
+                         "(new pairs: other seed and size than training) for choosing the match threshold")
+    ap.add_argument("--seed", type=int, default=EVAL_SEED)
+    ap.add_argument("--no-stereo", action="store_true")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
     ours = Ours(args.binary, args.weights, args.work, args.max_keypoints)
     spec = PairSpec(size=(640, 480))
 
     rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
-    for pi, name in enumerate(n for n in photos.HELD_OUT if not n.startswith("motorcycle")):
+    names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")] if args.photos == "heldout" \
+        else photos.training_names()
+    for pi, name in enumerate(names):
         photo = photos.load_rgb(name)
         for i in range(args.pairs_per_photo):
-            rng = np.random.default_rng([EVAL_SEED, pi, i])
+            rng = np.random.default_rng([args.seed, pi, i])
             a, b, h = make_pair(photo, rng, spec)
             tag = f"{name}_{i:03d}"
             fa, fb = ours.features(tag + "_a", a), ours.features(tag + "_b", b)
@@ -144,6 +151,11 @@ def main():
     result = {"homography": {
         "openglue": {f"{t:.1f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
         "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
+
+    result["weights"] = args.weights
+    result["photos"] = args.photos
+    if args.no_stereo or args.photos != "heldout":
+        return finish(result, args.out)
 
     # stereo pair with ground-truth disparity of the left image (Middlebury convention x_right = x_left - d)
     import skimage.data
@@ -177,13 +189,16 @@ def main():
     good, known = stereo_ok(mc, cl, cr)
     stereo["smnn_cv2"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
     result["stereo_motorcycle"] = stereo
-    result["weights"] = args.weights
+    finish(result, args.out)
+
+
+def finish(result, out):
     text = json.dumps(result, indent=1)
     print(text)
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
+    if out:
+        with open(out + ".tmp", "w") as f:
             f.write(text + "\n")
-        os.replace(args.out + ".tmp", args.out)
+        os.replace(out + ".tmp", out)
 
 
 if __name__ == "__main__":

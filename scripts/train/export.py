@@ -8,6 +8,7 @@ Also writes ``<output stem>.loss.csv`` (the loss curve) next to the model, and p
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -16,11 +17,27 @@ import tempfile
 import torch
 
 
+def set_match_threshold(path: str, threshold: float) -> None:
+    """Rewrite the stored config (safetensors metadata key ``openglue_config``) with a new match threshold."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(path, "pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    cfg = json.loads(meta["openglue_config"])
+    cfg["match_threshold"] = threshold
+    meta["openglue_config"] = json.dumps(cfg)
+    save_file(tensors, path, metadata=meta)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True)
     ap.add_argument("--binary", default="target/release/openglue")
     ap.add_argument("--output", default="fixtures/models/default.safetensors")
+    ap.add_argument("--match-threshold", type=float, default=None,
+                    help="store this confidence threshold in the model's config (the default for `openglue match`)")
     args = ap.parse_args()
     ck = torch.load(os.path.join(args.run, "checkpoint.pt"), weights_only=False)
     with tempfile.TemporaryDirectory() as tmp:
@@ -29,6 +46,8 @@ def main():
         out_tmp = os.path.join(tmp, "model.safetensors")
         subprocess.run([args.binary, "convert", pth, "--attention", "softmax", "--heads", "4", "--output", out_tmp],
                        check=True)
+        if args.match_threshold is not None:
+            set_match_threshold(out_tmp, args.match_threshold)
         shutil.copyfile(out_tmp, args.output + ".tmp")
         os.replace(args.output + ".tmp", args.output)
     stem = os.path.splitext(args.output)[0]
