@@ -1,20 +1,21 @@
 //! `openglue match` through the built binary: a real pair, original-frame coordinates under
 //! `--resize`, `--viz`, every input format, empty results, and clear errors for bad input.
 //!
-//! The matches are asserted with `--match-threshold 0` (every mutual match): the embedded default
-//! model may be an untrained initialisation, whose residual mix still matches by descriptors.
+//! The embedded default model is still being trained, so tests that assert match *quality* (the
+//! homography, original-frame coordinates) use it with the residual mix turned to the descriptors
+//! (`match_common::descriptor_only_model`) and `--match-threshold 0` (every mutual match); the
+//! default model itself is run for consistency only.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use serde_json::Value;
 
+mod match_common;
+use match_common::{descriptor_only_model, fixture};
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_openglue"))
-}
-
-fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(rel)
 }
 
 fn tmpdir(name: &str) -> PathBuf {
@@ -104,10 +105,31 @@ fn real_pair_gives_consistent_matches_and_the_true_homography() {
     let d = tmpdir("real");
     let out = d.join("m.json");
     let (a, b) = (fixture("match/coffee_a.jpg"), fixture("match/coffee_b_warped.jpg"));
+    // The embedded default model: a consistent result with mutual matches.
+    let o = run_match(&a, &b, &["--max-keypoints", "256", "--match-threshold", "0"], &out);
+    ok(&o);
+    let r = load(&out);
+    assert!(check_consistent(&r) > 0);
+    assert_eq!(r["geometry"], "fundamental", "default geometry without intrinsics");
+    assert!(r["settings"]["weights"].as_str().unwrap().contains("embedded"));
+    // Quality, with the descriptor-only model.
+    let w = descriptor_only_model(&d);
+    let w = w.to_str().unwrap();
     let o = run_match(
         &a,
         &b,
-        &["--max-keypoints", "256", "--match-threshold", "0", "--geometry", "homography", "--threshold", "2"],
+        &[
+            "--weights",
+            w,
+            "--max-keypoints",
+            "256",
+            "--match-threshold",
+            "0",
+            "--geometry",
+            "homography",
+            "--threshold",
+            "2",
+        ],
         &out,
     );
     ok(&o);
@@ -120,10 +142,7 @@ fn real_pair_gives_consistent_matches_and_the_true_homography() {
     assert_eq!(r["image_size0"], serde_json::json!([600, 400]));
     let e = h_error(&r);
     assert!(e < 3.0, "homography off by {e} px");
-    // Default geometry without intrinsics: fundamental. With both: essential with R and t.
-    let o = run_match(&a, &b, &["--max-keypoints", "256", "--match-threshold", "0"], &out);
-    ok(&o);
-    assert_eq!(load(&out)["geometry"], "fundamental");
+    // With both intrinsics: essential, with R and t when found.
     let k = "500,500,300,200";
     let o = run_match(&a, &b, &["--max-keypoints", "256", "--match-threshold", "0", "--k0", k, "--k1", k], &out);
     ok(&o);
@@ -138,10 +157,13 @@ fn resize_reports_original_image_coordinates() {
     let d = tmpdir("resize");
     let out = d.join("m.json");
     let (a, b) = (fixture("match/coffee_a.jpg"), fixture("match/coffee_b_warped.jpg"));
+    let w = descriptor_only_model(&d);
     let o = run_match(
         &a,
         &b,
         &[
+            "--weights",
+            w.to_str().unwrap(),
             "--max-keypoints",
             "256",
             "--match-threshold",
@@ -188,7 +210,8 @@ fn gray_rgba_16_bit_images_and_viz_size() {
     let (rgba, g16, gray, small) = write_images(&d);
     let out = d.join("m.json");
     let viz = d.join("m.png");
-    let flags = ["--max-keypoints", "128", "--match-threshold", "0"];
+    let w = descriptor_only_model(&d);
+    let flags = ["--weights", w.to_str().unwrap(), "--max-keypoints", "128", "--match-threshold", "0"];
     let o = bin()
         .arg("match")
         .arg(&rgba)

@@ -1,18 +1,18 @@
 //! `openglue match-pairs` through the built binary: a small batch, resuming, failing pairs,
 //! the MegaDepth format with metrics (and EXIF-style rotations), malformed lines, and thread-count
-//! independence.
+//! independence. Match quality is asserted with the descriptor-only variant of the default model
+//! (see tests/match_common), the embedded model being still in training.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use serde_json::Value;
 
+mod match_common;
+use match_common::{descriptor_only_model, fixture};
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_openglue"))
-}
-
-fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(rel)
 }
 
 fn tmpdir(name: &str) -> PathBuf {
@@ -72,7 +72,9 @@ const BATCH: &str = "# three pairs\na.png sub/b.jpg\n\nsub/b.jpg c.png\n   \na.p
 fn batch_completes_and_resumes() {
     let d = tmpdir("batch");
     write_crops(&d.join("img"));
-    let o = run(&d, BATCH, &[]);
+    let w = descriptor_only_model(&d);
+    let w = w.to_str().unwrap();
+    let o = run(&d, BATCH, &["--weights", w]);
     ok(&o);
     let s = summary(&d);
     assert_eq!((s["pairs"].as_u64(), s["matched"].as_u64(), s["failed"].as_u64()), (Some(3), Some(3), Some(0)));
@@ -91,7 +93,7 @@ fn batch_completes_and_resumes() {
     let mtimes: Vec<_> = outs.iter().map(|p| std::fs::metadata(p).unwrap().modified().unwrap()).collect();
 
     // Again: every pair is skipped, nothing extracted, outputs untouched.
-    let o = run(&d, BATCH, &[]);
+    let o = run(&d, BATCH, &["--weights", w]);
     ok(&o);
     let s = summary(&d);
     assert_eq!((s["matched"].as_u64(), s["skipped"].as_u64()), (Some(0), Some(3)));
@@ -101,14 +103,14 @@ fn batch_completes_and_resumes() {
 
     // A removed output is redone from cached features.
     std::fs::remove_file(&outs[0]).unwrap();
-    let o = run(&d, BATCH, &[]);
+    let o = run(&d, BATCH, &["--weights", w]);
     ok(&o);
     let s = summary(&d);
     assert_eq!((s["matched"].as_u64(), s["skipped"].as_u64()), (Some(1), Some(2)));
     assert_eq!((s["images_extracted"].as_u64(), s["images_from_cache"].as_u64()), (Some(0), Some(2)));
 
     // Other extraction settings: new cache entries, every pair redone.
-    let o = run(&d, BATCH, &["--max-keypoints", "100"]);
+    let o = run(&d, BATCH, &["--weights", w, "--max-keypoints", "100"]);
     ok(&o);
     let s = summary(&d);
     assert_eq!((s["matched"].as_u64(), s["images_extracted"].as_u64()), (Some(3), Some(3)));
@@ -155,7 +157,9 @@ fn megadepth_format_gives_metrics() {
     std::fs::copy(fixture("match/motorcycle_left.jpg"), d.join("img/left.jpg")).unwrap();
     std::fs::copy(fixture("match/motorcycle_right.jpg"), d.join("img/right.jpg")).unwrap();
     let pairs = format!("{}{}", megadepth_line(0, 0), megadepth_line(0, 1));
-    let o = run(&d, &pairs, &["--resize", "370x250", "--max-keypoints", "256"]);
+    let w = descriptor_only_model(&d);
+    let flags = ["--weights", w.to_str().unwrap(), "--resize", "370x250", "--max-keypoints", "256"];
+    let o = run(&d, &pairs, &flags);
     ok(&o);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("precision") && stdout.contains("AUC"), "{stdout}");
@@ -170,6 +174,12 @@ fn megadepth_format_gives_metrics() {
         assert!((0.0..=1.0).contains(&a), "AUC@{k} = {a}");
     }
     assert!(m["pose_auc"]["20"].as_f64().unwrap() > 0.5, "{m}");
+    // Resuming with K and T in the settings: both pairs skipped, the same metrics from their outputs.
+    let o = run(&d, &pairs, &flags);
+    ok(&o);
+    let s2 = summary(&d);
+    assert_eq!((s2["skipped"].as_u64(), s2["matched"].as_u64()), (Some(2), Some(0)));
+    assert_eq!(s2["metrics"], s["metrics"]);
     let outs = pair_outputs(&d);
     assert_eq!(outs.len(), 2, "the rotated pair is a pair of its own");
     for p in outs {

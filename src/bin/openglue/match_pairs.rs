@@ -390,11 +390,15 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             continue;
         }
         let expected = pipeline::settings_json(&settings, &model_name, model_hash, &model, &geoms[idx]);
-        let expected = serde_json::json!({ "pipeline": expected, "rotation0": rot.0, "rotation1": rot.1 });
+        let mut expected = serde_json::json!({ "pipeline": expected, "rotation0": rot.0, "rotation1": rot.1 });
+        // Resume compares this hash of the settings as serialised from memory (never a float parsed
+        // back from JSON, which need not round-trip exactly).
+        let key = format!("{:016x}", fnv1a64(expected.to_string().as_bytes()));
+        expected["key"] = key.clone().into();
         let existing = std::fs::read(a.output.join(&name))
             .ok()
             .and_then(|b| serde_json::from_slice::<MatchResult>(&b).ok())
-            .filter(|r| r.settings == expected && check_in_range(r));
+            .filter(|r| r.settings.get("key").and_then(|k| k.as_str()) == Some(key.as_str()) && check_in_range(r));
         match existing {
             Some(r) => results[idx] = Some(r),
             None => todo.push((idx, name, expected)),
@@ -541,7 +545,10 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     };
     let json = serde_json::to_vec_pretty(&summary).map_err(|e| Error::format("<json>", e.to_string()))?;
     write_atomic(&summary_path, &json)?;
-    println!(
+    let mut report = String::new();
+    use std::fmt::Write as _;
+    let _ = writeln!(
+        report,
         "{} pairs: {matched} matched, {skipped} already done, {duplicates} duplicates, {failed} failed \
          ({} images extracted, {} from cache) in {:.1} s; summary: {}",
         pairs.len(),
@@ -551,17 +558,23 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         summary_path.display()
     );
     if let Some(m) = &metrics {
-        println!("metrics over {} of {} pairs with ground truth:", prec.len(), with_gt);
-        println!("  precision      {:.4}", mean(&prec));
-        println!("  matching score {:.4}", mean(&mscore));
+        let _ = writeln!(report, "metrics over {} of {} pairs with ground truth:", prec.len(), with_gt);
+        let _ = writeln!(report, "  precision      {:.4}", mean(&prec));
+        let _ = writeln!(report, "  matching score {:.4}", mean(&mscore));
         if essential_only {
-            println!(
+            let _ = writeln!(
+                report,
                 "  pose AUC@5/10/20 {:.4} / {:.4} / {:.4}",
                 m["pose_auc"]["5"].as_f64().unwrap_or(0.0),
                 m["pose_auc"]["10"].as_f64().unwrap_or(0.0),
                 m["pose_auc"]["20"].as_f64().unwrap_or(0.0)
             );
         }
+    }
+    {
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        let _ = out.write_all(report.as_bytes()).and_then(|_| out.flush());
     }
     if failed > 0 {
         return Err(Error::Io {
