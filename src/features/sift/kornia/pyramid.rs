@@ -2,8 +2,8 @@
 //!
 //! Planes are row-major `(H, W)` f32 ([`Plane`]); pixel `(x, y)` is column `x`, row `y`, pixel
 //! centres at integer coordinates. All arithmetic is f32 in the order kornia/PyTorch evaluate it on
-//! the CPU, except where noted (sums inside convolutions are accumulated tap by tap, PyTorch's own
-//! order is backend-specific; the difference is rounding, ~1e-7 relative).
+//! the CPU, fused multiply-adds included (checked bit for bit against torch 2.15 on x86-64; the
+//! 5×5 `pyrdown` blur is accumulated tap by tap, which may differ from oneDNN's order by rounding).
 //!
 //! - **Border `'reflect'`** (torch `F.pad(mode="reflect")`, extended periodically by kornia's `_pad`
 //!   beyond one period): `…cb|abcd|cb…` without repeating the edge pixel, i.e. OpenCV's
@@ -15,12 +15,15 @@
 //!   `g = exp(−d / (2σ²))`, `g / Σg`; the 2D kernel is the outer product `k_y[i]·k_x[j]`.
 //! - **Separable blur** ([`blur_separable`], ScalePyramid's `_blur_fast` and `gaussian_blur2d`):
 //!   horizontal pass, then vertical, each on the reflect-padded plane,
-//!   `out = p[0]·k₀; out += p[t]·k_t` for `t = 1..k` (kornia's `_gaussian_blur2d_cpu` order).
+//!   `out = p[0]·k₀; out = fma(p[t], k_t, out)` for `t = 1..k` (kornia's `_gaussian_blur2d_cpu`
+//!   order; PyTorch's `addcmul_` and convolutions fuse the multiply-add, and so does this, which
+//!   makes the scale space bit-identical to kornia's on x86 CPUs).
 //! - **Bilinear resize** ([`resize_bilinear`], `F.interpolate(mode="bilinear")`): per axis the scale
 //!   is `(in − 1)/(out − 1)` with `align_corners=True` (source `= scale·d`), else `in/out` (source
 //!   `= scale·(d + ½) − ½`, negative clamped to 0), all in f32; `i₀ = min(⌊src⌋, in − 1)`,
 //!   `λ = clamp(src − i₀, 0, 1)`, `i₁ = min(i₀ + 1, in − 1)`; the value is
-//!   `(p[y₀,x₀]·(1−λx) + p[y₀,x₁]·λx)·(1−λy) + (p[y₁,x₀]·(1−λx) + p[y₁,x₁]·λx)·λy`.
+//!   `t_r = fma(p[r,x₀], 1−λx, p[r,x₁]·λx)` for rows `r = y₀, y₁`, then `fma(t₀, 1−λy, t₁·λy)`
+//!   (PyTorch's `t0·w0 + t1·w1` as its compiler contracts it).
 //! - **`pyrdown`** ([`pyrdown`], the levels of `extract_patches_from_pyramid`): 5×5 binomial blur
 //!   `[1 4 6 4 1]ᵀ[1 4 6 4 1]/256` with reflect border, then bilinear resize to `(⌊H/2⌋, ⌊W/2⌋)`
 //!   with `align_corners=False`.
@@ -106,6 +109,70 @@ pub fn gaussian_kernel2d_f32(ksize: usize, sigma: f32) -> Vec<f32> {
     out
 }
 
+/// `out[i] = fma(a[i], k, out[i])`: one rounding per tap, as PyTorch's CPU kernels compute the
+/// accumulation (`addcmul_`, convolutions). Hardware FMA when the CPU has it, else the exact
+/// software `mul_add`; the result is the same bits either way.
+pub fn fma_accumulate(out: &mut [f32], a: &[f32], k: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            unsafe { fma_accumulate_x86(out, a, k) };
+            return;
+        }
+    }
+    fma_accumulate_generic(out, a, k)
+}
+
+#[inline(always)]
+fn fma_accumulate_generic(out: &mut [f32], a: &[f32], k: f32) {
+    for (o, &v) in out.iter_mut().zip(a) {
+        *o = v.mul_add(k, *o);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_accumulate_x86(out: &mut [f32], a: &[f32], k: f32) {
+    fma_accumulate_generic(out, a, k)
+}
+
+/// One output row of the bilinear resize: `t_r = fma(p[r, x₀], 1 − λx, p[r, x₁]·λx)` per source
+/// row, `out = fma(t₀, 1 − λy, t₁·λy)` (PyTorch's `t0 * w0 + t1 * w1`, contracted to an FMA).
+fn bilinear_row(out: &mut [f32], r0: &[f32], r1: &[f32], xt: &[(usize, usize, f32, f32)], wy0: f32, wy1: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            unsafe { bilinear_row_x86(out, r0, r1, xt, wy0, wy1) };
+            return;
+        }
+    }
+    bilinear_row_generic(out, r0, r1, xt, wy0, wy1)
+}
+
+#[inline(always)]
+fn bilinear_row_generic(out: &mut [f32], r0: &[f32], r1: &[f32], xt: &[(usize, usize, f32, f32)], wy0: f32, wy1: f32) {
+    for (o, &(x0, x1, wx0, wx1)) in out.iter_mut().zip(xt) {
+        let t0 = r0[x0].mul_add(wx0, r0[x1] * wx1);
+        let t1 = r1[x0].mul_add(wx0, r1[x1] * wx1);
+        *o = t0.mul_add(wy0, t1 * wy1);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn bilinear_row_x86(
+    out: &mut [f32],
+    r0: &[f32],
+    r1: &[f32],
+    xt: &[(usize, usize, f32, f32)],
+    wy0: f32,
+    wy1: f32,
+) {
+    bilinear_row_generic(out, r0, r1, xt, wy0, wy1)
+}
+
 const BAND: usize = 64;
 
 /// Separable blur with reflect border: horizontal kernel `kx`, then vertical `ky` (odd lengths).
@@ -130,9 +197,7 @@ pub fn blur_separable(src: &Plane, kx: &[f32], ky: &[f32]) -> Plane {
                 *o = p * kx[0];
             }
             for (t, &kt) in kx.iter().enumerate().skip(1) {
-                for (o, &p) in out.iter_mut().zip(&padded[t..t + w]) {
-                    *o += p * kt;
-                }
+                fma_accumulate(out, &padded[t..t + w], kt);
             }
         }
     });
@@ -153,9 +218,7 @@ pub fn blur_separable(src: &Plane, kx: &[f32], ky: &[f32]) -> Plane {
                         *o = p * kt;
                     }
                 } else {
-                    for (o, &p) in out.iter_mut().zip(r) {
-                        *o += p * kt;
-                    }
+                    fma_accumulate(out, r, kt);
                 }
             }
         }
@@ -206,11 +269,7 @@ pub fn resize_bilinear(src: &Plane, ow: usize, oh: usize, align_corners: bool) -
             let (r0, r1) = (src.row(y0), src.row(y1));
             // SAFETY: band b writes rows b·BAND..(b+1)·BAND only.
             let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * ow), ow) };
-            for (o, &(x0, x1, wx0, wx1)) in out.iter_mut().zip(&xt) {
-                let t0 = r0[x0] * wx0 + r0[x1] * wx1;
-                let t1 = r1[x0] * wx0 + r1[x1] * wx1;
-                *o = t0 * wy0 + t1 * wy1;
-            }
+            bilinear_row(out, r0, r1, &xt, wy0, wy1);
         }
     });
     Plane { w: ow, h: oh, data }
