@@ -52,7 +52,28 @@ def main():
         os.replace(args.output + ".tmp", args.output)
     stem = os.path.splitext(args.output)[0]
     shutil.copyfile(os.path.join(args.run, "loss.csv"), stem + ".loss.csv")
+    plot_loss(stem + ".loss.csv", stem + ".loss.png")
     print(f"exported step {ck['step']} to {args.output}")
+
+
+def plot_loss(csv_path: str, png_path: str) -> None:
+    """The loss curve (loss.csv: step, mean loss of the last 25 steps, lr, |grad|, k, matched/pair, pairs/h)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = np.loadtxt(csv_path, delimiter=",", usecols=(0, 1))
+    rows = rows.reshape(-1, 2)
+    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=100)
+    ax.plot(rows[:, 0], rows[:, 1], lw=1)
+    ax.set_xlabel("step (batch of 4 pairs)")
+    ax.set_ylabel("training NLL (mean of 25 steps)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png_path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
