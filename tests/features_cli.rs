@@ -186,7 +186,9 @@ fn usage_errors() {
         .arg(&out)
         .output()
         .unwrap();
-    assert_fails_naming(&o, "sift-kornia is not available", 1);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = Features::from_safetensors(&std::fs::read(&out).unwrap(), "o").unwrap();
+    assert!(f.len() > 500 && f.descriptor_dim == 128, "{} sift-kornia keypoints", f.len());
     let o =
         bin().arg("extract").arg(fixture("coffee.png")).args(["--features", "surf", "-o"]).arg(&out).output().unwrap();
     assert_fails_naming(&o, "surf", 2);

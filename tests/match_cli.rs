@@ -303,7 +303,6 @@ fn bad_images_are_clear_errors_and_keep_existing_outputs() {
     image::GrayImage::from_raw(1, 1, vec![7]).unwrap().save(&tiny).unwrap();
     fails_naming(&run_match(&tiny, &good, &[], &out), "tiny.png");
     fails_naming(&run_match(&good, &good, &["--max-pixels", "1000"], &out), "coffee_a.jpg");
-    fails_naming(&run_match(&good, &good, &["--features", "sift-kornia"], &out), "not available");
     fails_naming(&run_match(&good, &good, &["--geometry", "essential"], &out), "--k0");
     fails_naming(&run_match(&good, &good, &["--k0", "1,1,0"], &out), "--k0");
     assert_eq!(std::fs::read(&out).unwrap(), b"users data", "a failing run must not touch the output");

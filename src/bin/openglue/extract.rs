@@ -63,7 +63,7 @@ pub fn run(a: ExtractArgs) -> Result<(), Error> {
     let features = pipeline::extract(img, &source, &settings, 0)?.features;
     let [w, h] = features.image_size;
     let meta = serde_json::json!({
-        "features": "sift-opencv",
+        "features": a.features.name(),
         "image": source,
         "max_keypoints": a.max_keypoints,
         "nms_diameter": a.nms_diameter,

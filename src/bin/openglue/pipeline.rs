@@ -11,7 +11,7 @@
 use std::time::Instant;
 
 use clap::ValueEnum;
-use openglue::features::sift::{sift_opencv, GrayImage, SiftOpencvConfig};
+use openglue::features::sift::{sift_kornia, sift_opencv, GrayImage, SiftKorniaConfig, SiftOpencvConfig};
 use openglue::features::{Features, SideInfoMethod};
 use openglue::geometry::linalg::Mat3;
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
@@ -31,7 +31,7 @@ pub const DEFAULT_MODEL_NAME: &str = "<embedded default model fixtures/models/de
 pub enum Flavour {
     /// OpenGlue's OPENCV_SIFT: cv2 SIFT without contrast/edge rejection, NMS, top-k, RootSIFT.
     SiftOpencv,
-    /// kornia 0.9.2 SIFT as OpenGlue's models/features/sift.py configures it (not available yet).
+    /// kornia 0.9.2 SIFT as OpenGlue's models/features/sift.py configures it (DoG, NMS, top-k, RootSIFT).
     SiftKornia,
 }
 
@@ -45,10 +45,7 @@ impl Flavour {
     /// Errors for flavours this version cannot extract.
     pub fn check_available(self) -> Result<(), Error> {
         match self {
-            Flavour::SiftOpencv => Ok(()),
-            Flavour::SiftKornia => Err(Error::Config(
-                "--features sift-kornia is not available in this version; use --features sift-opencv".into(),
-            )),
+            Flavour::SiftOpencv | Flavour::SiftKornia => Ok(()),
         }
     }
     /// Descriptor width of the flavour.
@@ -189,9 +186,28 @@ pub fn extract(img: GrayImage, source: &str, settings: &ExtractSettings, rotatio
             message: format!("image is {}×{}, expected at least 2×2 pixels", img.width, img.height),
         });
     }
-    let config =
-        SiftOpencvConfig { max_keypoints: settings.max_keypoints, nms_diameter: settings.nms_diameter, rootsift: true };
-    let features = sift_opencv(&img, &config)?;
+    let features = match settings.flavour {
+        Flavour::SiftOpencv => {
+            let config = SiftOpencvConfig {
+                max_keypoints: settings.max_keypoints,
+                nms_diameter: settings.nms_diameter,
+                rootsift: true,
+            };
+            sift_opencv(&img, &config)?
+        }
+        Flavour::SiftKornia => {
+            // kornia's input as OpenGlue makes it: OpenCV's 8-bit grey / 255 (f64), as f32; the NMS
+            // window is an odd or even integer size (≤ 0: no NMS).
+            let gray = GrayImage {
+                width: img.width,
+                height: img.height,
+                pixels: img.pixels.iter().map(|&v| (v as f64 / 255.0) as f32).collect(),
+            };
+            let nms = if settings.nms_diameter > 0.0 { settings.nms_diameter.round() as usize } else { 0 };
+            let config = SiftKorniaConfig { max_keypoints: settings.max_keypoints, nms_diameter: nms, rootsift: true };
+            sift_kornia(&gray, &config)?
+        }
+    };
     Ok(ImageFeatures { features, original_size, rotation: rotation % 4 })
 }
 
