@@ -382,16 +382,21 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
         *slots[u].lock().unwrap() = out;
     });
     let mut cands: Vec<Candidate> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
-    cands.sort_by(|a, b| {
-        let (a, b) = (&a.kp, &b.kp);
-        a.pt[0]
-            .total_cmp(&b.pt[0])
-            .then(a.pt[1].total_cmp(&b.pt[1]))
-            .then(b.size.total_cmp(&a.size))
-            .then(b.response.total_cmp(&a.response))
-            .then(b.packed_octave.cmp(&a.packed_octave))
-    });
+    // Candidates all have angle 0, so this is step 6's order without the angle key.
+    cands.sort_by(|a, b| opencv_order(&a.kp, &b.kp));
     cands
+}
+
+/// Step 6's sort (OpenCV's `KeypointGreater`): x, y, size descending, angle, response descending,
+/// octave descending.
+fn opencv_order(a: &CvKeypoint, b: &CvKeypoint) -> std::cmp::Ordering {
+    a.pt[0]
+        .total_cmp(&b.pt[0])
+        .then(a.pt[1].total_cmp(&b.pt[1]))
+        .then(b.size.total_cmp(&a.size))
+        .then(a.angle.total_cmp(&b.angle))
+        .then(b.response.total_cmp(&a.response))
+        .then(b.packed_octave.cmp(&a.packed_octave))
 }
 
 /// Step 5: the orientations (degrees, OpenCV's convention) candidate `c` produces, in histogram
@@ -456,15 +461,7 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
     });
     let mut kps: Vec<CvKeypoint> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
     // removeDuplicatedSorted.
-    kps.sort_by(|a, b| {
-        a.pt[0]
-            .total_cmp(&b.pt[0])
-            .then(a.pt[1].total_cmp(&b.pt[1]))
-            .then(b.size.total_cmp(&a.size))
-            .then(a.angle.total_cmp(&b.angle))
-            .then(b.response.total_cmp(&a.response))
-            .then(b.packed_octave.cmp(&a.packed_octave))
-    });
+    kps.sort_by(opencv_order);
     kps.dedup_by(|b, a| a.pt == b.pt && a.size == b.size && a.angle == b.angle);
     kps.into_iter().map(halve).collect()
 }
