@@ -17,14 +17,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Args;
-use openglue::image_io::DEFAULT_MAX_PIXELS;
 use openglue::Error;
 
 use crate::common::{check_outputs, read, write_atomic};
-use crate::pipeline::{
-    self, check_model_fits, join, load_model, parse_k, parse_resize, ExtractSettings, Flavour, GeometryArg,
-    GeometrySettings, Resize,
-};
+use crate::pipeline::{self, join, parse_k, GeometryArg, GeometrySettings, PipelineArgs};
 use crate::viz;
 
 #[derive(Args)]
@@ -33,22 +29,8 @@ pub struct MatchArgs {
     image0: PathBuf,
     /// Second image.
     image1: PathBuf,
-    /// Model weights (safetensors, Lightning .ckpt or .pth) [default: the embedded default model].
-    #[arg(long)]
-    weights: Option<PathBuf>,
-    /// Feature flavour.
-    #[arg(long, value_enum, default_value = "sift-opencv")]
-    features: Flavour,
-    /// Keep at most N keypoints per image, the strongest by response (0 = all).
-    #[arg(long, default_value_t = 2048)]
-    max_keypoints: usize,
-    /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it).
-    #[arg(long, default_value_t = 9.0, allow_negative_numbers = true)]
-    nms_diameter: f32,
-    /// Resize both images to W×H before extraction, or keep the original size; keypoints are
-    /// always reported in original-image pixels.
-    #[arg(long, value_parser = parse_resize, default_value = "original")]
-    resize: Resize,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
     /// Intrinsics of image 0 `fx,fy,cx,cy` (original-image pixels).
     #[arg(long)]
     k0: Option<String>,
@@ -58,18 +40,6 @@ pub struct MatchArgs {
     /// Geometry to verify the matches with [default: essential with --k0 and --k1, else fundamental].
     #[arg(long, value_enum)]
     geometry: Option<GeometryArg>,
-    /// Maximum inlier residual in pixels (Sampson distance for E/F, transfer error for H).
-    #[arg(long, default_value_t = 1.0)]
-    threshold: f64,
-    /// Seed of the MAGSAC++ sampler.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Confidence a mutual match must exceed [default: the model's stored config, else 0.2].
-    #[arg(long)]
-    match_threshold: Option<f64>,
-    /// Refuse images (and resize targets) with more than P pixels.
-    #[arg(long, default_value_t = DEFAULT_MAX_PIXELS)]
-    max_pixels: u64,
     /// Output JSON.
     #[arg(long, short)]
     output: PathBuf,
@@ -103,7 +73,8 @@ pub fn geometry_settings(
 
 pub fn run(a: MatchArgs) -> Result<(), Error> {
     let start = Instant::now();
-    a.features.check_available()?;
+    let p = &a.pipeline;
+    p.features.check_available()?;
     let mut outputs = vec![a.output.as_path()];
     if let Some(v) = &a.viz {
         if v == &a.output {
@@ -112,27 +83,13 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
         outputs.push(v.as_path());
     }
     let mut inputs = vec![a.image0.as_path(), a.image1.as_path()];
-    if let Some(w) = &a.weights {
+    if let Some(w) = &p.weights {
         inputs.push(w.as_path());
     }
     check_outputs(&inputs, &outputs)?;
-    let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), a.threshold, a.seed)?;
-    let settings = ExtractSettings {
-        flavour: a.features,
-        max_keypoints: a.max_keypoints,
-        nms_diameter: a.nms_diameter,
-        resize: a.resize.0,
-        max_pixels: a.max_pixels,
-    };
-    if !settings.nms_diameter.is_finite() {
-        return Err(Error::invalid("--nms-diameter", format!("{}, expected a finite number", a.nms_diameter)));
-    }
-
-    // The model first: a model that does not fit the features fails before any image work.
-    let wbytes = a.weights.as_ref().map(|p| read(p)).transpose()?;
-    let wname = a.weights.as_ref().map(|p| p.display().to_string());
-    let (model, model_name, model_hash) = load_model(wbytes.as_deref().zip(wname.as_deref()), a.match_threshold)?;
-    check_model_fits(&model, &model_name, a.features)?;
+    let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), p.threshold, p.seed)?;
+    let settings = p.extract_settings()?;
+    let (model, model_name, model_hash) = p.load_model()?;
 
     let (s0, s1) = (a.image0.display().to_string(), a.image1.display().to_string());
     let (b0, b1) = (read(&a.image0)?, read(&a.image1)?);

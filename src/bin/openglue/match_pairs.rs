@@ -48,7 +48,6 @@ use openglue::features::Features;
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::metrics;
 use openglue::geometry::solvers::Point;
-use openglue::image_io::DEFAULT_MAX_PIXELS;
 use openglue::safetensors_io::read_safetensors;
 use openglue::Error;
 use serde::Serialize;
@@ -56,8 +55,7 @@ use serde::Serialize;
 use crate::common::{check_outputs, read, write_atomic};
 use crate::match_cmd::geometry_settings;
 use crate::pipeline::{
-    self, check_model_fits, fnv1a64, load_model, par_map, parse_resize, ExtractSettings, Flavour, GeometryArg,
-    GeometrySettings, ImageFeatures, MatchResult, Resize,
+    self, fnv1a64, par_map, ExtractSettings, GeometryArg, GeometrySettings, ImageFeatures, MatchResult, PipelineArgs,
 };
 use crate::progress::Progress;
 
@@ -74,36 +72,11 @@ pub struct MatchPairsArgs {
     /// Feature cache directory [default: <output>/features].
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Model weights [default: the embedded default model].
-    #[arg(long)]
-    weights: Option<PathBuf>,
-    /// Feature flavour.
-    #[arg(long, value_enum, default_value = "sift-opencv")]
-    features: Flavour,
-    /// Keep at most N keypoints per image (0 = all).
-    #[arg(long, default_value_t = 2048)]
-    max_keypoints: usize,
-    /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it).
-    #[arg(long, default_value_t = 9.0, allow_negative_numbers = true)]
-    nms_diameter: f32,
-    /// Resize every image to W×H before extraction, or keep the original size.
-    #[arg(long, value_parser = parse_resize, default_value = "original")]
-    resize: Resize,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
     /// Geometry [default: essential for pairs with intrinsics, else fundamental].
     #[arg(long, value_enum)]
     geometry: Option<GeometryArg>,
-    /// Maximum inlier residual in pixels.
-    #[arg(long, default_value_t = 1.0)]
-    threshold: f64,
-    /// Seed of the MAGSAC++ sampler (the same for every pair).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Confidence a mutual match must exceed [default: the model's stored config, else 0.2].
-    #[arg(long)]
-    match_threshold: Option<f64>,
-    /// Refuse images (and resize targets) with more than P pixels.
-    #[arg(long, default_value_t = DEFAULT_MAX_PIXELS)]
-    max_pixels: u64,
 }
 
 /// Ground truth of a MegaDepth-format line.
@@ -323,16 +296,15 @@ fn check_in_range(r: &MatchResult) -> bool {
 
 pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let start = Instant::now();
-    a.features.check_available()?;
-    if !a.nms_diameter.is_finite() {
-        return Err(Error::invalid("--nms-diameter", format!("{}, expected a finite number", a.nms_diameter)));
-    }
+    let pl = &a.pipeline;
+    pl.features.check_available()?;
+    let settings = pl.extract_settings()?;
     let src = a.pairs.display().to_string();
     let bytes = read(&a.pairs)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let pairs = parse_pairs(text, &src)?;
-    if !(a.threshold > 0.0 && a.threshold.is_finite()) {
-        return Err(Error::invalid("--threshold", format!("{} px, expected a finite value > 0", a.threshold)));
+    if !(pl.threshold > 0.0 && pl.threshold.is_finite()) {
+        return Err(Error::invalid("--threshold", format!("{} px, expected a finite value > 0", pl.threshold)));
     }
     // The geometry of every pair is decided (and checked) before any work.
     let mut geoms = Vec::with_capacity(pairs.len());
@@ -341,8 +313,8 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             (Some(gt), g) => GeometrySettings {
                 kind: g.unwrap_or(GeometryArg::Essential),
                 k: Some((gt.k0, gt.k1)),
-                threshold: a.threshold,
-                seed: a.seed,
+                threshold: pl.threshold,
+                seed: pl.seed,
             },
             (None, Some(GeometryArg::Essential)) => {
                 return Err(Error::format(
@@ -350,21 +322,11 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
                     format!("line {}: --geometry essential needs intrinsics, but the line has none", p.line),
                 ))
             }
-            (None, g) => geometry_settings(g.or(Some(GeometryArg::Fundamental)), None, None, a.threshold, a.seed)?,
+            (None, g) => geometry_settings(g.or(Some(GeometryArg::Fundamental)), None, None, pl.threshold, pl.seed)?,
         };
         geoms.push(g);
     }
-    let wbytes = a.weights.as_ref().map(|p| read(p)).transpose()?;
-    let wname = a.weights.as_ref().map(|p| p.display().to_string());
-    let (model, model_name, model_hash) = load_model(wbytes.as_deref().zip(wname.as_deref()), a.match_threshold)?;
-    check_model_fits(&model, &model_name, a.features)?;
-    let settings = ExtractSettings {
-        flavour: a.features,
-        max_keypoints: a.max_keypoints,
-        nms_diameter: a.nms_diameter,
-        resize: a.resize.0,
-        max_pixels: a.max_pixels,
-    };
+    let (model, model_name, model_hash) = pl.load_model()?;
     let cache_dir = a.cache.clone().unwrap_or_else(|| a.output.join("features"));
     for d in [&a.output, &cache_dir] {
         std::fs::create_dir_all(d).map_err(|e| Error::Io {
@@ -537,8 +499,8 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             "weights": model_name,
             "weights_fnv1a64": format!("{model_hash:016x}"),
             "match_threshold": model.config.match_threshold,
-            "threshold": a.threshold,
-            "seed": a.seed,
+            "threshold": pl.threshold,
+            "seed": pl.seed,
             "cache": cache_dir.display().to_string(),
         }),
         seconds: start.elapsed().as_secs_f64(),

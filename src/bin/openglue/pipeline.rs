@@ -211,6 +211,65 @@ pub fn extract(img: GrayImage, source: &str, settings: &ExtractSettings, rotatio
     Ok(ImageFeatures { features, original_size, rotation: rotation % 4 })
 }
 
+/// The flags `openglue match` and `openglue match-pairs` share: model, features and the robust fit.
+#[derive(clap::Args)]
+pub struct PipelineArgs {
+    /// Model weights (safetensors, Lightning .ckpt or .pth) [default: the embedded default model].
+    #[arg(long)]
+    pub weights: Option<std::path::PathBuf>,
+    /// Feature flavour.
+    #[arg(long, value_enum, default_value = "sift-opencv")]
+    pub features: Flavour,
+    /// Keep at most N keypoints per image, the strongest by response (0 = all).
+    #[arg(long, default_value_t = 2048)]
+    pub max_keypoints: usize,
+    /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it).
+    #[arg(long, default_value_t = 9.0, allow_negative_numbers = true)]
+    pub nms_diameter: f32,
+    /// Resize the images to W×H before extraction, or keep the original size; keypoints are
+    /// always reported in original-image pixels.
+    #[arg(long, value_parser = parse_resize, default_value = "original")]
+    pub resize: Resize,
+    /// Maximum inlier residual in pixels (Sampson distance for E/F, transfer error for H).
+    #[arg(long, default_value_t = 1.0)]
+    pub threshold: f64,
+    /// Seed of the MAGSAC++ sampler (the same for every pair).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Confidence a mutual match must exceed [default: the model's stored config, else 0.2].
+    #[arg(long)]
+    pub match_threshold: Option<f64>,
+    /// Refuse images (and resize targets) with more than P pixels.
+    #[arg(long, default_value_t = openglue::image_io::DEFAULT_MAX_PIXELS)]
+    pub max_pixels: u64,
+}
+
+impl PipelineArgs {
+    /// Checks the extraction flags and returns them as settings.
+    pub fn extract_settings(&self) -> Result<ExtractSettings, Error> {
+        if !self.nms_diameter.is_finite() {
+            return Err(Error::invalid("--nms-diameter", format!("{}, expected a finite number", self.nms_diameter)));
+        }
+        Ok(ExtractSettings {
+            flavour: self.features,
+            max_keypoints: self.max_keypoints,
+            nms_diameter: self.nms_diameter,
+            resize: self.resize.0,
+            max_pixels: self.max_pixels,
+        })
+    }
+
+    /// Loads `--weights` (or the embedded model) and checks that it fits the features, so that a
+    /// model that does not fit fails before any image work. Returns the model, its name and hash.
+    pub fn load_model(&self) -> Result<(OpenGlue<f32>, String, u64), Error> {
+        let bytes = self.weights.as_ref().map(|p| crate::common::read(p)).transpose()?;
+        let name = self.weights.as_ref().map(|p| p.display().to_string());
+        let loaded = load_model(bytes.as_deref().zip(name.as_deref()), self.match_threshold)?;
+        check_model_fits(&loaded.0, &loaded.1, self.features)?;
+        Ok(loaded)
+    }
+}
+
 /// Loads the matcher from `bytes` (the embedded default when `None`).
 pub fn load_model(
     bytes: Option<(&[u8], &str)>,
