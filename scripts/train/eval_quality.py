@@ -35,7 +35,7 @@ import photos  # noqa: E402
 from homography_pairs import PairSpec, make_pair, project  # noqa: E402
 
 EVAL_SEED = 777_000_111  # training uses other seeds (make_dataset.py --seed)
-THRESHOLDS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(20))  # 0.0, 0.05, ..., 0.95
 
 
 def rootsift(desc: np.ndarray) -> np.ndarray:
@@ -149,7 +149,7 @@ def main():
                   f"smnn_cv2 {rows['smnn_cv2'][0][-1]}/{rows['smnn_cv2'][1][-1]}  "
                   f"smnn_same {rows['smnn_same'][0][-1]}/{rows['smnn_same'][1][-1]}", flush=True)
     result = {"homography": {
-        "openglue": {f"{t:.1f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
+        "openglue": {f"{t:.2f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
         "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
 
     result["weights"] = args.weights
@@ -179,7 +179,7 @@ def main():
     stereo = {}
     m, sc = ours.match(fl, fr, "moto")
     good, known = stereo_ok(m, kl, kr)
-    stereo["openglue"] = {f"{t:.1f}": {"correct": int(good[sc > t].sum()), "with_ground_truth": int(known[sc > t].sum())}
+    stereo["openglue"] = {f"{t:.2f}": {"correct": int(good[sc > t].sum()), "with_ground_truth": int(known[sc > t].sum())}
                           for t in THRESHOLDS}
     ms = smnn(load_file(fl)["descriptors"].astype(np.float64), load_file(fr)["descriptors"].astype(np.float64))
     good, known = stereo_ok(ms, kl, kr)

@@ -34,12 +34,13 @@ def set_match_threshold(path: str, threshold: float) -> None:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True)
+    ap.add_argument("--checkpoint", default="checkpoint.pt", help="checkpoint file inside --run (e.g. a snapshot)")
     ap.add_argument("--binary", default="target/release/openglue")
     ap.add_argument("--output", default="fixtures/models/default.safetensors")
     ap.add_argument("--match-threshold", type=float, default=None,
                     help="store this confidence threshold in the model's config (the default for `openglue match`)")
     args = ap.parse_args()
-    ck = torch.load(os.path.join(args.run, "checkpoint.pt"), weights_only=False)
+    ck = torch.load(os.path.join(args.run, args.checkpoint), weights_only=False)
     with tempfile.TemporaryDirectory() as tmp:
         pth = os.path.join(tmp, "model.pth")
         torch.save({k: v.detach().float() if v.is_floating_point() else v for k, v in ck["model"].items()}, pth)
