@@ -219,3 +219,72 @@ fn samplers_are_valid_and_reproducible() {
     }
     assert_eq!(max_rank, 49);
 }
+
+/// The manifold refinement never increases its cost, from perturbed starting poses, with any
+/// subset of the correspondences.
+#[test]
+fn refinement_never_increases_cost() {
+    use openglue::geometry::{pose, refine};
+    for seed in 0..40u64 {
+        let s = scene(100 + seed, 120, 0.3, 1.0);
+        let ki = linalg::inverse(&s.k).unwrap();
+        let mut rng = SplitMix64(seed);
+        let dr = pose::rotation_exp(&[0.02 * rng.normal(), 0.02 * rng.normal(), 0.02 * rng.normal()]);
+        let r0 = linalg::mul(&s.r, &dr);
+        let t0 = [s.t[0] + 0.05 * rng.normal(), s.t[1] + 0.05 * rng.normal(), s.t[2] + 0.05 * rng.normal()];
+        let idx: Vec<usize> = (0..s.x0.len()).filter(|i| seed % 2 == 0 || i % 3 != 0).collect();
+        for loss in [magsac::MagsacLoss::new(2.0), magsac::MagsacLoss::polishing(2.0)] {
+            let (r, t, st) = refine::refine_essential(&s.x0, &s.x1, &idx, &ki, &ki, &loss, &r0, &t0, 30);
+            assert!(st.final_cost <= st.initial_cost, "seed {seed}: {} > {}", st.final_cost, st.initial_cost);
+            assert!((linalg::dot(&t, &t) - 1.0).abs() < 1e-12);
+            assert!((linalg::det(&r) - 1.0).abs() < 1e-9);
+            if st.iterations > 0 {
+                assert!(st.final_cost < st.initial_cost);
+            }
+        }
+    }
+}
+
+/// A fixed seed gives bit-identical estimates across runs and inside thread pools of 1 and 2
+/// threads (the estimator is sequential; this guards against hidden global state).
+#[test]
+fn fixed_seed_is_reproducible_across_runs_and_threads() {
+    let s = scene(77, 200, 0.4, 0.8);
+    let cfg = MagsacConfig { threshold: 2.0, seed: 11, min_iterations: 200, ..Default::default() };
+    let run = || {
+        let e = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &cfg).unwrap().unwrap();
+        (e.model, e.pose.unwrap(), e.iterations, e.inliers)
+    };
+    let first = run();
+    assert_eq!(first, run());
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let outs: Vec<_> = pool.install(|| {
+            use rayon::prelude::*;
+            (0..4).into_par_iter().map(|_| run()).collect()
+        });
+        assert!(outs.iter().all(|o| *o == first), "{threads} threads");
+    }
+}
+
+/// Degenerate essential input never panics: zero motion, coincident points, points on a line,
+/// huge and tiny coordinates give an error or "no model" (or a model, for zero motion), and every
+/// minimal sample of them is handled by the allocation-free solver.
+#[test]
+fn essential_degenerate_input_never_panics() {
+    let k = magsac::intrinsics(800.0, 800.0, 320.0, 240.0);
+    let cfg = MagsacConfig { threshold: 2.0, max_iterations: 300, ..Default::default() };
+    let mut rng = SplitMix64(3);
+    let a: Vec<Point> = (0..60).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
+    let line: Vec<Point> = (0..60).map(|i| [3.0 * i as f64, 2.0 * i as f64 + 1.0]).collect();
+    let huge: Vec<Point> = a.iter().map(|p| [p[0] * 1e150, p[1] * 1e150]).collect();
+    let tiny: Vec<Point> = a.iter().map(|p| [p[0] * 1e-150, p[1] * 1e-150]).collect();
+    for (x0, x1) in [(&a, &a), (&line, &line), (&line, &a), (&huge, &a), (&tiny, &tiny)] {
+        let _ = magsac::estimate(ModelKind::Essential, x0, x1, Some((&k, &k)), &cfg);
+    }
+    let z = [[0.0; 2]; 5];
+    let mut out = [[[0.0; 3]; 3]; 10];
+    assert_eq!(openglue::geometry::fivept::essential_5pt_minimal(&z, &z, true, &mut out), 0);
+    let nan = [[f64::NAN, 0.0]; 5];
+    assert_eq!(openglue::geometry::fivept::essential_5pt_minimal(&nan, &z, true, &mut out), 0);
+}

@@ -60,21 +60,6 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
     #[test]
-    fn five_point_recovers_e(seed in any::<u64>()) {
-        let (r, t, a, b) = scene(seed, 5);
-        let e_true = pose::essential_from_rt(&r, &t);
-        let sols = solvers::essential_5pt(&a, &b).unwrap();
-        prop_assert!(!sols.is_empty() && sols.len() <= 10);
-        for e in &sols {
-            for i in 0..5 {
-                prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
-            }
-        }
-        let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
-        prop_assert!(best < 1e-7, "best {best}");
-    }
-
-    #[test]
     fn seven_point_recovers_f(seed in any::<u64>()) {
         let (r, t, a, b) = scene(seed, 7);
         let (k0, k1) = (kmat(700.0, 320.0, 240.0), kmat(900.0, 500.0, 380.0));
@@ -160,6 +145,100 @@ proptest! {
             for j in 0..3 { prop_assert!((rr[i][j] - r[i][j]).abs() < 1e-9); }
         }
     }
+}
+
+// The 5-point tests use a fixed proptest seed: a few random samples in 10⁵ are ill-conditioned
+// enough to miss the true E (see `five_point_recovery_rate`), which must not make CI flaky.
+proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: 512,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(5),
+        ..ProptestConfig::default()
+    })]
+
+    #[test]
+    fn five_point_recovers_e(seed in any::<u64>()) {
+        let (r, t, a, b) = scene(seed, 5);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let sols = solvers::essential_5pt(&a, &b).unwrap();
+        prop_assert!(!sols.is_empty() && sols.len() <= 10);
+        for e in &sols {
+            for i in 0..5 {
+                prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
+            }
+        }
+        let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        prop_assert!(best < 1e-7, "best {best}");
+    }
+
+    /// The allocation-free solver: every solution satisfies the 5 constraints and the essential
+    /// constraints to 1e-9, the true E is among them, and the solution set is the action-matrix
+    /// reference's (each real solution of one is within 1e-6 of one of the other's, except for
+    /// ill-conditioned roots, which both may report or miss).
+    #[test]
+    fn five_point_fast_matches_reference(seed in any::<u64>()) {
+        let (r, t, a, b) = scene(seed, 5);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let fast = solvers::essential_5pt(&a, &b).unwrap();
+        let reference = solvers::essential_5pt_reference(&a, &b).unwrap();
+        for e in &fast {
+            for i in 0..5 {
+                prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
+            }
+            prop_assert!(linalg::det(e).abs() < 1e-9);
+            let eet = linalg::mul(e, &linalg::transpose(e));
+            let tr = eet[0][0] + eet[1][1] + eet[2][2];
+            let c = linalg::mul(&eet, e);
+            for i in 0..3 {
+                for j in 0..3 {
+                    prop_assert!((2.0 * c[i][j] - tr * e[i][j]).abs() < 1e-9);
+                }
+            }
+        }
+        let best = fast.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        prop_assert!(best < 1e-7, "best {best}");
+        let near = |e: &Mat3, set: &[Mat3]| set.iter().map(|f| dist_projective(e, f)).fold(f64::INFINITY, f64::min);
+        let unmatched_fast = fast.iter().filter(|e| near(e, &reference) > 1e-6).count();
+        let unmatched_ref = reference.iter().filter(|e| near(e, &fast) > 1e-6).count();
+        prop_assert!(unmatched_fast <= 1 && unmatched_ref <= 1,
+            "fast {} vs reference {} solutions, {unmatched_fast}/{unmatched_ref} unmatched", fast.len(), reference.len());
+    }
+}
+
+/// The SVD-free (Horn) decomposition gives the same four (R, t) as the SVD one, up to order.
+#[test]
+fn horn_decomposition_matches_svd() {
+    for seed in 0..200u64 {
+        let (r, t, _, _) = scene(seed, 5);
+        let e = linalg::normalize_projective(&pose::essential_from_rt(&r, &t)).unwrap();
+        let fast = pose::decompose_essential_fast(&e).unwrap();
+        let svd = pose::decompose_essential(&e).unwrap();
+        for (rf, tf) in &fast {
+            let found = svd.iter().any(|(rs, ts)| {
+                let dr: f64 =
+                    rf.iter().flatten().zip(rs.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                let dt: f64 = (0..3).map(|i| (tf[i] - ts[i]).abs()).fold(0.0, f64::max);
+                dr < 1e-9 && dt < 1e-9
+            });
+            assert!(found, "seed {seed}");
+        }
+    }
+}
+
+/// On 20 000 seeded exact samples the allocation-free solver misses the true E (no solution
+/// within 1e-7) at most as often as the action-matrix reference, and at most twice.
+#[test]
+fn five_point_recovery_rate() {
+    let (mut fast_missed, mut ref_missed) = (0, 0);
+    for seed in 0..20_000u64 {
+        let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let best = |sols: Vec<Mat3>| sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        fast_missed += usize::from(!(best(solvers::essential_5pt(&a, &b).unwrap()) < 1e-7));
+        ref_missed += usize::from(!(best(solvers::essential_5pt_reference(&a, &b).unwrap()) < 1e-7));
+    }
+    println!("missed: fast {fast_missed}, reference {ref_missed} of 20000");
+    assert!(fast_missed <= 2 && fast_missed <= ref_missed, "fast {fast_missed}, reference {ref_missed}");
 }
 
 #[test]

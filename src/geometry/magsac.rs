@@ -40,9 +40,9 @@
 //! Everything is deterministic for a given seed.
 
 use super::linalg::{self, Mat3};
-use super::pose;
 use super::sampler::Sampler;
 use super::solvers::{self, Point};
+use super::{fivept, pose, refine};
 use crate::{Error, Result};
 
 /// Which model to estimate.
@@ -242,24 +242,95 @@ pub struct MagsacLoss {
     upper_k: f64,
     outlier_loss: f64,
     c: f64,
-    /// `ρ` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`, for [`MagsacLoss::loss_fast`].
-    lut: Vec<f64>,
+    /// `ρ / lut_scale` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`, for [`MagsacLoss::loss_fast`]
+    /// (shared by all thresholds).
+    lut: &'static [f64],
+    /// `w / wlut_scale` at the same points, for [`MagsacLoss::weight_fast`].
+    wlut: &'static [f64],
+    lut_scale: f64,
+    wlut_scale: f64,
 }
+
+/// σ_max of [`MagsacLoss::polishing`], in units of τ.
+pub const POLISH_SIGMA: f64 = 0.7;
+/// Residual cut-off of [`MagsacLoss::polishing`], in units of τ.
+pub const POLISH_CUTOFF: f64 = 1.5;
 
 const LUT_N: usize = 8192;
 
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
     pub fn new(threshold: f64) -> Self {
+        // ρ scales as τ ρ₁(r/τ) and w as w₁(r/τ)/τ: the tables are computed once, for τ = 1.
+        static UNIT: std::sync::OnceLock<(f64, Vec<f64>, Vec<f64>)> = std::sync::OnceLock::new();
+        let (k, lut, wlut) = UNIT.get_or_init(|| {
+            let l = MagsacLoss::exact(1.0, None);
+            (l.k, l.table(|l, r| l.loss(r)), l.table(|l, r| l.weight(r)))
+        });
+        let mut l = MagsacLoss::exact(threshold, Some(*k));
+        (l.lut, l.wlut, l.lut_scale, l.wlut_scale) = (lut, wlut, threshold, 1.0 / threshold);
+        l
+    }
+
+    /// The constants for threshold τ (σ_max = τ/k), without tables.
+    fn exact(threshold: f64, k: Option<f64>) -> Self {
         let nu = 4.0;
-        let k = chi_quantile(nu, 0.99);
+        let k = k.unwrap_or_else(|| chi_quantile(nu, 0.99));
         let sigma_max = threshold / k;
         let upper_k = upper_gamma((nu - 1.0) / 2.0, k * k / 2.0);
         let outlier_loss = sigma_max * 2f64.powf((nu - 1.0) / 2.0) * lower_gamma((nu + 1.0) / 2.0, k * k / 2.0);
         let c = 1.0 / (2f64.powf(nu / 2.0) * ln_gamma(nu / 2.0).exp());
-        let mut l = MagsacLoss { nu, k, threshold, sigma_max, upper_k, outlier_loss, c, lut: Vec::new() };
-        l.lut = (0..=LUT_N).map(|j| l.loss(threshold * (j as f64 / LUT_N as f64).sqrt())).collect();
+        MagsacLoss {
+            nu,
+            k,
+            threshold,
+            sigma_max,
+            upper_k,
+            outlier_loss,
+            c,
+            lut: &[],
+            wlut: &[],
+            lut_scale: 1.0,
+            wlut_scale: 1.0,
+        }
+    }
+
+    /// `f` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`.
+    fn table(&self, f: impl Fn(&Self, f64) -> f64) -> Vec<f64> {
+        (0..=LUT_N).map(|j| f(self, self.threshold * (j as f64 / LUT_N as f64).sqrt())).collect()
+    }
+
+    /// The loss of danini/magsac's σ-consensus++ polishing (`magsac.h`, `sigmaConsensusPlusPlus`,
+    /// which scores with `σ_max = τ / k` but re-weights with a wider σ_max): the same formulas with
+    /// `σ_max = POLISH_SIGMA · τ` and residuals cut at `POLISH_CUTOFF · τ` (`Γ((ν−1)/2, k²/2)` keeps
+    /// k = 3.64), `ρ(r > cutoff) = ρ(cutoff)`.
+    pub fn polishing(threshold: f64) -> Self {
+        static UNIT: std::sync::OnceLock<(MagsacLoss, Vec<f64>, Vec<f64>)> = std::sync::OnceLock::new();
+        let (unit, lut, wlut) = UNIT.get_or_init(|| {
+            let mut l = MagsacLoss::exact(POLISH_CUTOFF, None);
+            l.sigma_max = POLISH_SIGMA;
+            l.outlier_loss = f64::INFINITY;
+            l.outlier_loss = l.loss(POLISH_CUTOFF);
+            let (a, b) = (l.table(|l, r| l.loss(r)), l.table(|l, r| l.weight(r)));
+            (l, a, b)
+        });
+        let mut l = unit.clone();
+        l.threshold = POLISH_CUTOFF * threshold;
+        l.sigma_max = POLISH_SIGMA * threshold;
+        l.outlier_loss *= threshold;
+        (l.lut, l.wlut, l.lut_scale, l.wlut_scale) = (lut, wlut, threshold, 1.0 / threshold);
         l
+    }
+
+    /// `w(r)` by linear interpolation in `r²` of a table of 8193 exact values; zero beyond τ.
+    pub fn weight_fast(&self, r: f64) -> f64 {
+        if !(r <= self.threshold) {
+            return 0.0;
+        }
+        let u = (r / self.threshold).powi(2) * LUT_N as f64;
+        let j = (u as usize).min(LUT_N - 1);
+        let f = u - j as f64;
+        self.wlut_scale * (self.wlut[j] + f * (self.wlut[j + 1] - self.wlut[j]))
     }
 
     /// `ρ(r)` by linear interpolation in `r²` of a table of 8193 exact values (absolute deviation
@@ -271,7 +342,7 @@ impl MagsacLoss {
         let u = (r / self.threshold).powi(2) * LUT_N as f64;
         let j = (u as usize).min(LUT_N - 1);
         let f = u - j as f64;
-        self.lut[j] + f * (self.lut[j + 1] - self.lut[j])
+        self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
     }
 
     /// `ρ(r)`, `r ≥ 0` in pixels.
@@ -323,6 +394,14 @@ pub fn transfer(h: &Mat3, a: &Point, b: &Point) -> f64 {
     (v[0] / v[2] - b[0]).hypot(v[1] / v[2] - b[1])
 }
 
+/// Buffers reused across the iterations.
+#[derive(Default)]
+struct Scratch {
+    mask: Vec<bool>,
+    idx: Vec<usize>,
+    models: Vec<Mat3>,
+}
+
 struct Problem<'a> {
     kind: ModelKind,
     px0: &'a [Point],
@@ -370,120 +449,77 @@ impl Problem<'_> {
         Some(l)
     }
 
-    fn minimal(&self, idx: &[usize]) -> Vec<Mat3> {
+    /// Models of the minimal sample `idx` into `out` (cleared first).
+    fn minimal(&self, idx: &[usize], out: &mut Vec<Mat3>) {
+        out.clear();
+        if self.kind == ModelKind::Essential {
+            // Allocation-free: fixed-size solver, SVD-free pose candidates. Cheirality on the sample:
+            // a solution whose (R, t) candidates all leave a point behind a camera is not a physical
+            // pose (this also removes the twin solutions of near-planar scenes).
+            let a: [Point; 5] = std::array::from_fn(|k| self.c0[idx[k]]);
+            let b: [Point; 5] = std::array::from_fn(|k| self.c1[idx[k]]);
+            let mut sols = [[[0.0; 3]; 3]; 10];
+            let n = fivept::essential_5pt_minimal(&a, &b, false, &mut sols);
+            out.extend(sols[..n].iter().filter(|e| pose::cheiral_pose_all(e, &a, &b).is_some()));
+            return;
+        }
         let a: Vec<Point> = idx.iter().map(|&i| self.c0[i]).collect();
         let b: Vec<Point> = idx.iter().map(|&i| self.c1[i]).collect();
         let r = match self.kind {
-            // Cheirality on the sample: a solution whose best (R, t) does not put all 5 points in
-            // front of both cameras is not a physical pose (this also removes the twin solutions
-            // of near-planar scenes).
-            ModelKind::Essential => solvers::essential_5pt(&a, &b).map(|v| {
-                v.into_iter()
-                    .filter(|e| pose::recover_pose(e, &a, &b, None).is_ok_and(|(_, _, nf)| nf == a.len()))
-                    .collect()
-            }),
             ModelKind::Fundamental => solvers::fundamental_7pt(&a, &b),
-            ModelKind::Homography => solvers::homography_dlt(&a, &b, None),
+            _ => solvers::homography_dlt(&a, &b, None),
         };
-        r.unwrap_or_default()
+        out.extend(r.unwrap_or_default());
     }
-    /// Levenberg–Marquardt refinement of an essential matrix on the manifold, minimising
-    /// `Σ wᵢ sᵢ²` with `sᵢ` the signed Sampson distance in pixels. Parameters: a rotation update
-    /// `R ← exp([ω]ₓ) R` and a tangent step of the unit translation; numeric central-difference
-    /// Jacobian; 10 iterations at most.
-    fn refine_essential(&self, cur: &Mat3, w: &[f64]) -> Option<Mat3> {
-        let idx: Vec<usize> = (0..w.len()).filter(|&i| w[i] > 0.0).collect();
-        if idx.len() < 6 {
+
+    /// Local optimisation of an essential matrix `e` (loss `l`, residuals `res`): the (R, t) chosen
+    /// by cheirality over all its inliers (`r ≤ τ`), refined by [`refine::refine_essential`] over the
+    /// correspondences with `r ≤ radius` (a subset, for speed, inside the loop) for at most `iters`
+    /// steps; kept when its MAGSAC++ loss over all correspondences is lower.
+    fn lo_essential(
+        &self,
+        e: &Mat3,
+        l: f64,
+        res: &[f64],
+        radius: f64,
+        iters: usize,
+        scratch: &mut Scratch,
+    ) -> (Mat3, f64) {
+        let Some(ne) = self.refine_with(e, res, radius, iters, scratch, &self.loss) else { return (*e, l) };
+        match self.bounded_loss(&ne, l) {
+            Some(nl) => (ne, nl),
+            None => (*e, l),
+        }
+    }
+
+    /// The final polish of an essential matrix: [`refine::refine_essential`] over all
+    /// correspondences with [`MagsacLoss::polishing`]; returns the polished model and its MAGSAC++
+    /// loss (which may be higher than `l`).
+    fn polish_essential(&self, e: &Mat3, l: f64, res: &[f64], iters: usize, scratch: &mut Scratch) -> (Mat3, f64) {
+        let pl = MagsacLoss::polishing(self.loss.threshold);
+        let Some(ne) = self.refine_with(e, res, f64::INFINITY, iters, scratch, &pl) else { return (*e, l) };
+        (ne, self.bounded_loss(&ne, f64::INFINITY).unwrap_or(f64::INFINITY))
+    }
+
+    fn refine_with(
+        &self,
+        e: &Mat3,
+        res: &[f64],
+        radius: f64,
+        iters: usize,
+        scratch: &mut Scratch,
+        loss: &MagsacLoss,
+    ) -> Option<Mat3> {
+        scratch.mask.clear();
+        scratch.mask.extend(res.iter().map(|&r| r <= self.loss.threshold));
+        if scratch.mask.iter().filter(|m| **m).count() < 6 {
             return None;
         }
-        let mask: Vec<bool> = w.iter().map(|v| *v > 0.0).collect();
-        let (r0, t0, _) = pose::recover_pose(cur, &self.c0, &self.c1, Some(&mask)).ok()?;
-        let resid = |r: &Mat3, t: &[f64; 3], out: &mut Vec<f64>| {
-            out.clear();
-            let f = self.pixel_model(&pose::essential_from_rt(r, t));
-            let ft = linalg::transpose(&f);
-            for &i in &idx {
-                let (a, b) = (&self.px0[i], &self.px1[i]);
-                let fa = linalg::mul_vec(&f, &[a[0], a[1], 1.0]);
-                let fb = linalg::mul_vec(&ft, &[b[0], b[1], 1.0]);
-                let num = b[0] * fa[0] + b[1] * fa[1] + fa[2];
-                let den = (fa[0] * fa[0] + fa[1] * fa[1] + fb[0] * fb[0] + fb[1] * fb[1]).sqrt();
-                out.push(if den > 0.0 { w[i].sqrt() * num / den } else { 0.0 });
-            }
-        };
-        let apply = |r: &Mat3, t: &[f64; 3], d: &[f64; 5]| {
-            // tangent basis of the unit sphere at t
-            let helper = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
-            let b1 = linalg::cross(t, &helper);
-            let n1 = linalg::dot(&b1, &b1).sqrt();
-            let b1 = [b1[0] / n1, b1[1] / n1, b1[2] / n1];
-            let b2 = linalg::cross(t, &b1);
-            let nt = [
-                t[0] + d[3] * b1[0] + d[4] * b2[0],
-                t[1] + d[3] * b1[1] + d[4] * b2[1],
-                t[2] + d[3] * b1[2] + d[4] * b2[2],
-            ];
-            let n = linalg::dot(&nt, &nt).sqrt();
-            (linalg::mul(&pose::rotation_exp(&[d[0], d[1], d[2]]), r), [nt[0] / n, nt[1] / n, nt[2] / n])
-        };
-        let (mut r, mut t) = (r0, t0);
-        let mut res = Vec::new();
-        resid(&r, &t, &mut res);
-        let mut cost: f64 = res.iter().map(|v| v * v).sum();
-        let mut lambda = 1e-3;
-        let (mut rp, mut rm) = (Vec::new(), Vec::new());
-        for _ in 0..10 {
-            let h = 1e-6;
-            let mut jac = vec![vec![0.0; 5]; res.len()];
-            for p in 0..5 {
-                let mut d = [0.0; 5];
-                d[p] = h;
-                let (ra, ta) = apply(&r, &t, &d);
-                resid(&ra, &ta, &mut rp);
-                d[p] = -h;
-                let (rb, tb) = apply(&r, &t, &d);
-                resid(&rb, &tb, &mut rm);
-                for i in 0..res.len() {
-                    jac[i][p] = (rp[i] - rm[i]) / (2.0 * h);
-                }
-            }
-            let mut jtj = vec![vec![0.0; 5]; 5];
-            let mut jtr = vec![vec![0.0]; 5];
-            for i in 0..res.len() {
-                for a in 0..5 {
-                    jtr[a][0] -= jac[i][a] * res[i];
-                    for b in 0..5 {
-                        jtj[a][b] += jac[i][a] * jac[i][b];
-                    }
-                }
-            }
-            let mut improved = false;
-            for _ in 0..6 {
-                let mut m = jtj.clone();
-                for a in 0..5 {
-                    m[a][a] += lambda * jtj[a][a].max(1e-12);
-                }
-                let Some(step) = linalg::solve(m, jtr.clone()) else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let d = [step[0][0], step[1][0], step[2][0], step[3][0], step[4][0]];
-                let (rn, tn) = apply(&r, &t, &d);
-                resid(&rn, &tn, &mut rp);
-                let c: f64 = rp.iter().map(|v| v * v).sum();
-                if c < cost {
-                    (r, t, cost) = (rn, tn, c);
-                    std::mem::swap(&mut res, &mut rp);
-                    lambda = (lambda * 0.1).max(1e-9);
-                    improved = true;
-                    break;
-                }
-                lambda *= 10.0;
-            }
-            if !improved {
-                break;
-            }
-        }
+        let (r, t, _) = pose::recover_pose(e, &self.c0, &self.c1, Some(&scratch.mask)).ok()?;
+        scratch.idx.clear();
+        scratch.idx.extend((0..res.len()).filter(|&i| res[i] <= radius));
+        let (r, t, _) =
+            refine::refine_essential(self.px0, self.px1, &scratch.idx, &self.k0i, &self.k1i, loss, &r, &t, iters);
         linalg::normalize_projective(&pose::essential_from_rt(&r, &t))
     }
 
@@ -492,9 +528,6 @@ impl Problem<'_> {
     /// minimises `Σ wᵢ · sampsonᵢ²` to first order (for E the calibrated algebraic residual equals
     /// the pixel one of `F = K1⁻ᵀ E K0⁻¹`).
     fn weighted(&self, cur: &Mat3, w: &[f64]) -> Option<Mat3> {
-        if self.kind == ModelKind::Essential {
-            return self.refine_essential(cur, w);
-        }
         let mut w = w.to_vec();
         if self.kind != ModelKind::Homography {
             let f = self.pixel_model(cur);
@@ -518,7 +551,6 @@ impl Problem<'_> {
         let b: Vec<Point> = idx.iter().map(|&i| self.c1[i]).collect();
         let ww: Vec<f64> = idx.iter().map(|&i| w[i]).collect();
         let r = match self.kind {
-            ModelKind::Essential if idx.len() >= 8 => solvers::essential_linear(&a, &b, Some(&ww)),
             ModelKind::Fundamental if idx.len() >= 8 => solvers::fundamental_8pt(&a, &b, Some(&ww)),
             ModelKind::Homography if idx.len() >= 4 => solvers::homography_dlt(&a, &b, Some(&ww)),
             _ => return None,
@@ -625,17 +657,26 @@ pub fn estimate(
     let mut best: Option<(Mat3, f64)> = None;
     let mut res = Vec::with_capacity(n);
     let mut sample = Vec::with_capacity(m);
+    let mut scratch = Scratch::default();
+    let mut models = std::mem::take(&mut scratch.models);
     let mut budget = cfg.max_iterations;
     let mut it = 0usize;
+    // Local optimisation inside the loop works on the correspondences within 3τ of the model.
+    let lo_radius = 3.0 * cfg.threshold;
     while it < budget.max(cfg.min_iterations.min(cfg.max_iterations)) {
         it += 1;
         sampler.sample(m, &mut sample);
-        for model in prob.minimal(&sample) {
+        prob.minimal(&sample, &mut models);
+        for model in models.iter() {
             // Score with early exit once the loss cannot beat the best so far.
             let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
-            let Some(l) = prob.bounded_loss(&model, bound) else { continue };
-            prob.residuals(&model, &mut res);
-            let (cur, cur_l) = polish(&prob, model, l, res.clone(), cfg.irls_iterations);
+            let Some(l) = prob.bounded_loss(model, bound) else { continue };
+            prob.residuals(model, &mut res);
+            let (cur, cur_l) = if kind == ModelKind::Essential {
+                prob.lo_essential(model, l, &res, lo_radius, 4 * cfg.irls_iterations, &mut scratch)
+            } else {
+                polish(&prob, *model, l, res.clone(), cfg.irls_iterations)
+            };
             prob.residuals(&cur, &mut res);
             let inl = count(&res);
             best = Some((cur, cur_l));
@@ -657,8 +698,16 @@ pub fn estimate(
     }
     let Some((model, l)) = best else { return Ok(None) };
     prob.residuals(&model, &mut res);
-    // Final σ-consensus++ with more IRLS steps.
-    let (model, l) = polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1));
+    // Final σ-consensus++ with more steps, over all correspondences.
+    let (model, l) = if kind == ModelKind::Essential {
+        // The best model refined with the scoring loss, then with the wider polishing loss of
+        // the reference implementation (kept unconditionally: it optimises a different objective).
+        let (m1, l1) = prob.lo_essential(&model, l, &res.clone(), f64::INFINITY, 50, &mut scratch);
+        prob.residuals(&m1, &mut res);
+        prob.polish_essential(&m1, l1, &res.clone(), 50, &mut scratch)
+    } else {
+        polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1))
+    };
     prob.residuals(&model, &mut res);
     let inliers: Vec<bool> = res.iter().map(|&r| r <= cfg.threshold).collect();
     let num_inliers = inliers.iter().filter(|v| **v).count();

@@ -22,9 +22,12 @@
     clippy::type_complexity
 )]
 
+pub mod fivept;
 pub mod linalg;
 pub mod magsac;
 pub mod metrics;
+pub mod poly;
 pub mod pose;
+pub mod refine;
 pub mod sampler;
 pub mod solvers;

@@ -49,6 +49,61 @@ pub fn decompose_essential(e: &Mat3) -> Result<[(Mat3, [f64; 3]); 4]> {
     Ok([(r1, t), (r1, tn), (r2, t), (r2, tn)])
 }
 
+/// The four `(R, t)` candidates of an essential matrix without an SVD (Horn 1990): `t` is the unit
+/// vector orthogonal to the columns of `E` (the largest cross product of two columns), and with
+/// `b = ±t ‖E‖_F / √2`, `R = (cof(E) − [b]ₓ E) / |b|²` (`cof` the cofactor matrix), which is exact
+/// for an exact essential matrix and close to a rotation for a nearly exact one. Same order as
+/// [`decompose_essential`] up to the sign of `t`. `None` for a (numerically) zero or non-finite E.
+pub fn decompose_essential_fast(e: &Mat3) -> Option<[(Mat3, [f64; 3]); 4]> {
+    let col = |j: usize| [e[0][j], e[1][j], e[2][j]];
+    let cands = [linalg::cross(&col(0), &col(1)), linalg::cross(&col(0), &col(2)), linalg::cross(&col(1), &col(2))];
+    let mut t = cands[0];
+    for c in &cands[1..] {
+        if linalg::dot(c, c) > linalg::dot(&t, &t) {
+            t = *c;
+        }
+    }
+    let n = linalg::dot(&t, &t).sqrt();
+    let en2 = e.iter().flatten().map(|v| v * v).sum::<f64>();
+    if !(n > 1e-300 && n.is_finite() && en2 > 0.0) {
+        return None;
+    }
+    let t = [t[0] / n, t[1] / n, t[2] / n];
+    let mut cof = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let (i1, i2) = ((i + 1) % 3, (i + 2) % 3);
+            let (j1, j2) = ((j + 1) % 3, (j + 2) % 3);
+            cof[i][j] = e[i1][j1] * e[i2][j2] - e[i1][j2] * e[i2][j1];
+        }
+    }
+    let bn = (en2 / 2.0).sqrt();
+    let rot = |sign: f64| {
+        let b = [sign * bn * t[0], sign * bn * t[1], sign * bn * t[2]];
+        let be = linalg::mul(&linalg::skew(&b), e);
+        let mut r = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] = (cof[i][j] - be[i][j]) / (bn * bn);
+            }
+        }
+        r
+    };
+    let (r1, r2) = (rot(1.0), rot(-1.0));
+    let tn = [-t[0], -t[1], -t[2]];
+    Some([(r1, t), (r1, tn), (r2, t), (r2, tn)])
+}
+
+/// The `(R, t)` of `E` that puts every correspondence (calibrated coordinates) in front of both
+/// cameras, by [`decompose_essential_fast`]; `None` when no candidate does.
+pub fn cheiral_pose_all(e: &Mat3, x0: &[Point], x1: &[Point]) -> Option<(Mat3, [f64; 3])> {
+    let cands = decompose_essential_fast(e)?;
+    cands.into_iter().find(|(r, t)| {
+        (0..x0.len())
+            .all(|i| matches!(triangulate_depths(r, t, &x0[i], &x1[i]), Some((d0, d1)) if d0 > 0.0 && d1 > 0.0))
+    })
+}
+
 /// Recovers `(R, t, n_front)` from `E` by the cheirality test: of the four decompositions the one
 /// with the most correspondences (calibrated coordinates) triangulating in front of both cameras
 /// (`d0 > 0`, `d1 > 0`), over the correspondences with `mask[i]` true (all when `None`).

@@ -345,10 +345,37 @@ fn poly_add(p: &Poly, q: &Poly, s: f64) -> Poly {
     r
 }
 
-/// 5-point essential matrix solver. Input: `n ≥ 5` correspondences in calibrated coordinates
-/// (with `n > 5` the 4 smallest right singular vectors are used). Output: up to 10 real solutions,
-/// each with singular values ∝ (1, 1, 0), unit Frobenius norm.
+/// 5-point essential matrix solver (allocation-free, [`super::fivept`]: Householder null space,
+/// Gauss–Jordan elimination, degree-10 hidden-variable polynomial). Input: `n ≥ 5` correspondences
+/// in calibrated coordinates (with `n > 5` the null space is that of the 4 smallest right singular
+/// vectors, by faer's SVD). Output: up to 10 real solutions, each with singular values ∝ (1, 1, 0),
+/// unit Frobenius norm, largest entry positive; none for a degenerate sample.
 pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
+    check_input("5-point essential", x0, x1, None, 5)?;
+    let mut out = [[[0.0; 3]; 3]; 10];
+    let n = if x0.len() == 5 {
+        let a: [Point; 5] = std::array::from_fn(|i| x0[i]);
+        let b: [Point; 5] = std::array::from_fn(|i| x1[i]);
+        super::fivept::essential_5pt_minimal(&a, &b, true, &mut out)
+    } else {
+        let rows: Vec<Vec<f64>> =
+            (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
+        let (_, sv, v) = linalg::svd_rows(&rows, 9)?;
+        if sv[4] <= 1e-12 * sv[0] {
+            return Ok(vec![]);
+        }
+        let basis: [[f64; 9]; 4] = std::array::from_fn(|k| std::array::from_fn(|r| v[r][5 + k]));
+        super::fivept::solve_from_basis(&basis, true, &mut out)
+    };
+    Ok(out[..n].to_vec())
+}
+
+/// 5-point essential matrix solver by the action matrix on faer (the reference for
+/// [`essential_5pt`], which computes the same solution set allocation-free and ~20× faster).
+/// Input: `n ≥ 5` correspondences in calibrated coordinates (with `n > 5` the 4 smallest right
+/// singular vectors are used). Output: up to 10 real solutions, each with singular values
+/// ∝ (1, 1, 0), unit Frobenius norm.
+pub fn essential_5pt_reference(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
     check_input("5-point essential", x0, x1, None, 5)?;
     let rows: Vec<Vec<f64>> =
         (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
@@ -358,6 +385,13 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
     }
     let basis: Vec<Mat3> =
         (0..4).map(|k| linalg::from_row_major(&(0..9).map(|r| v[r][5 + k]).collect::<Vec<_>>())).collect();
+    Ok(essential_from_basis_action(&basis))
+}
+
+/// The essential matrices in the span `x X + y Y + z Z + W` of `basis` by the action matrix of
+/// multiplication by x (eigenvectors by faer); the fallback of [`super::fivept`] for
+/// ill-conditioned hidden-variable polynomials.
+pub(crate) fn essential_from_basis_action(basis: &[Mat3]) -> Vec<Mat3> {
     // E entries as linear polynomials in x, y, z.
     let (ix, iy, iz, i1) = (mono_index([1, 0, 0]), mono_index([0, 1, 0]), mono_index([0, 0, 1]), 19);
     let mut e = [[[0.0; 20]; 3]; 3];
@@ -400,7 +434,7 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
     }
     let a: Vec<Vec<f64>> = eqs.iter().map(|p| p[..10].to_vec()).collect();
     let b: Vec<Vec<f64>> = eqs.iter().map(|p| p[10..].to_vec()).collect();
-    let Some(x) = linalg::solve(a, b) else { return Ok(vec![]) };
+    let Some(x) = linalg::solve(a, b) else { return vec![] };
     // cubic_m = −Σ_j x[m][j] B_j.  Action matrix of multiplication by x on B.
     let mut act = faer::Mat::<f64>::zeros(10, 10);
     let times_x: [(bool, usize); 10] = [
@@ -426,7 +460,7 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
             };
         }
     }
-    let Ok(eig) = act.eigen() else { return Ok(vec![]) };
+    let Ok(eig) = act.eigen() else { return vec![] };
     let s = eig.S().column_vector();
     let u = eig.U();
     let mut out = Vec::new();
@@ -455,7 +489,7 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
             out.push(m);
         }
     }
-    Ok(out)
+    out
 }
 
 /// Non-minimal (optionally weighted) essential matrix: the weighted 8-point least squares in

@@ -70,6 +70,9 @@ pub struct EstimateArgs {
     /// Maximum number of RANSAC iterations.
     #[arg(long, default_value_t = 10_000)]
     max_iterations: usize,
+    /// Minimum number of RANSAC iterations (default 500 for essential, 50 otherwise).
+    #[arg(long)]
+    min_iterations: Option<usize>,
     /// Output JSON.
     #[arg(long, short)]
     output: PathBuf,
@@ -161,6 +164,10 @@ struct BatchResult {
     estimate_ms: f64,
 }
 
+fn min_iterations(a: &EstimateArgs, kind: ModelKind) -> usize {
+    a.min_iterations.unwrap_or(if kind == ModelKind::Essential { 500 } else { 50 })
+}
+
 fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Result<(), Error> {
     check_outputs(&[path], &[&a.output])?;
     let src = path.display().to_string();
@@ -184,6 +191,7 @@ fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Resul
             confidence: a.confidence,
             seed: p.seed.unwrap_or(a.seed),
             max_iterations: a.max_iterations,
+            min_iterations: min_iterations(a, kind),
             ..Default::default()
         };
         let start = std::time::Instant::now();
@@ -243,6 +251,7 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
         confidence: a.confidence,
         seed: a.seed,
         max_iterations: a.max_iterations,
+        min_iterations: min_iterations(&a, kind),
         ..Default::default()
     };
     let est = magsac::estimate(kind, &x0, &x1, ks.as_ref().map(|(p, q)| (p, q)), &cfg)?;
