@@ -81,7 +81,8 @@ def main():
     errs[[3, 17]] = np.inf
     auc = {"errors": [e if np.isfinite(e) else 1e308 for e in errs.tolist()],
            "thresholds": [5.0, 10.0, 20.0], "auc": pose_auc(errs, [5.0, 10.0, 20.0]),
-           "maa10": float(np.mean([np.mean(errs < t) for t in range(1, 11)]))}
+           "maa10": float(np.mean(np.cumsum(np.histogram(np.where(np.isinf(errs), 1e6, errs), np.arange(11))[0])
+                                         / len(errs)))}
     doc = {"generator": "scripts/make_geometry_fixtures.py", "kornia": kornia.__version__,
            "torch": torch.__version__, "cases": cases, "auc": auc}
     os.makedirs(os.path.dirname(OUT), exist_ok=True)

@@ -83,6 +83,12 @@ fn pose_auc_and_maa() {
         close(*g, w, "pose_auc");
     }
     close(metrics::mean_average_accuracy(&errors, 10), a["maa10"].as_f64().unwrap(), "mAA@10");
+    // IMC's histogram over np.arange(11): an error of exactly 10° counts at τ = 10 (closed last bin),
+    // one of exactly 3° only from τ = 4 on; ∞ and NaN never count.
+    close(metrics::mean_average_accuracy(&[10.0], 10), 0.1, "mAA@10 at the closed edge");
+    close(metrics::mean_average_accuracy(&[3.0, f64::INFINITY], 10), 7.0 / 20.0, "mAA@10 at 3°");
+    close(metrics::mean_average_accuracy(&[f64::NAN, 0.5], 10), 0.5, "mAA@10 NaN");
+    close(metrics::mean_average_accuracy(&[5.0, 4.0], 5), 0.1, "mAA@5 strict at 5");
     // hand-computed: errors [0, 10] at threshold 10 → recall 0.5 on [0, 10) (10 is cut) → 0.5
     let g = metrics::pose_auc(&[0.0, 10.0], &[10.0]);
     close(g[0], 0.5, "pose_auc simple");

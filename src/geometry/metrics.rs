@@ -18,7 +18,8 @@
 //!   threshold `τ` (errors from `searchsorted(errors, τ)` on are cut, the last recall is held to
 //!   `τ`), divide by `τ`. Failures count as `∞` errors.
 //! - mAA@10° (Image Matching Challenge): the mean over `τ ∈ {1, 2, …, 10}` degrees of the fraction
-//!   of pairs with pose error `< τ`.
+//!   of pairs with pose error (the maximum of rotation and translation errors) `< τ`, `≤ 10` at
+//!   `τ = 10` (the closed last bin of the challenge's histogram).
 
 use super::linalg::{self, Mat3};
 use super::solvers::Point;
@@ -171,12 +172,18 @@ pub fn pose_auc(errors: &[f64], thresholds: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// mAA@`max_deg` (Image Matching Challenge): mean over `τ = 1, 2, …, max_deg` degrees of the
-/// fraction of errors `< τ`. `mAA@10°` is `mean_average_accuracy(errors, 10)`.
+/// mAA@`max_deg` (Image Matching Challenge, ubc-vision/image-matching-benchmark
+/// `utils/pack_helper.py` `compute_qt_auc`): the pose error is the maximum of the rotation and
+/// translation errors (thresholded jointly); the accuracy at `τ` is the fraction of all pairs with
+/// error `< τ`, from the cumulative histogram over the bins `np.arange(11)`, whose last bin is
+/// closed, so at `τ = 10` the fraction is of errors `≤ 10`; mAA@10° (`qt_auc_10`) is the mean over
+/// `τ = 1, 2, …, 10` and mAA@5° (`qt_auc_05`) over `τ = 1, …, 5`. `mAA@10°` is
+/// `mean_average_accuracy(errors, 10)`; failures (∞, NaN) never count as accurate.
 pub fn mean_average_accuracy(errors: &[f64], max_deg: usize) -> f64 {
     if errors.is_empty() || max_deg == 0 {
         return 0.0;
     }
     let n = errors.len() as f64;
-    (1..=max_deg).map(|t| errors.iter().filter(|e| **e < t as f64).count() as f64 / n).sum::<f64>() / max_deg as f64
+    let accurate = |e: f64, t: usize| if t == 10 { e <= 10.0 } else { e < t as f64 };
+    (1..=max_deg).map(|t| errors.iter().filter(|e| accurate(**e, t)).count() as f64 / n).sum::<f64>() / max_deg as f64
 }
