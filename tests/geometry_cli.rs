@@ -142,3 +142,51 @@ fn estimate_bad_input() {
     assert!(j["matrix"].is_null());
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn estimate_batch() {
+    let d = tmpdir("batch");
+    let mut lines = String::new();
+    for seed in [1u64, 2] {
+        let csv = scene_csv(150, seed);
+        let (x0, x1): (Vec<[f64; 2]>, Vec<[f64; 2]>) = csv
+            .lines()
+            .filter_map(|l| {
+                let v: Vec<f64> = l.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                (v.len() == 4).then(|| ([v[0], v[1]], [v[2], v[3]]))
+            })
+            .unzip();
+        let p = serde_json::json!({"x0": x0, "x1": x1, "k0": [800.0, 800.0, 320.0, 240.0], "k1": [800.0, 800.0, 320.0, 240.0], "seed": seed});
+        lines.push_str(&format!("{p}\n\n"));
+    }
+    let src = d.join("p.jsonl");
+    std::fs::write(&src, lines).unwrap();
+    let out = d.join("r.jsonl");
+    let (ok, err) = run(&[
+        "estimate",
+        "essential",
+        "--batch",
+        src.to_str().unwrap(),
+        "--threshold",
+        "2",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&out).unwrap();
+    let rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert_eq!(r["found"], true);
+        assert!(r["estimate_ms"].as_f64().unwrap() > 0.0);
+        assert!(r["t"][0].as_f64().unwrap().abs() > 0.95, "{r}");
+    }
+    // missing intrinsics is an error naming the line
+    std::fs::write(&src, "{\"x0\": [[0, 0]], \"x1\": [[0, 0]]}\n").unwrap();
+    let (ok, err) =
+        run(&["estimate", "essential", "--batch", src.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("line 1"), "{err}");
+    // --input and --batch together are a usage error
+    let (ok, _) = run(&["estimate", "essential", "--batch", "a", "--input", "b", "--output", "c"]);
+    assert!(!ok);
+}
