@@ -157,7 +157,7 @@ fn roots_in(c: &[f64], lo: f64, hi: f64, near_tol: f64, roots: &mut [f64], near:
 pub fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]) -> (usize, usize) {
     assert!(c.len() <= MAX_DEGREE + 1, "degree above {MAX_DEGREE}");
     let cmax = c.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    if !(cmax > 0.0 && cmax.is_finite()) || !c.iter().all(|v| v.is_finite()) {
+    if cmax == 0.0 || !c.iter().all(|v| v.is_finite()) {
         return (0, 0);
     }
     let mut buf = [0.0f64; MAX_DEGREE + 1];
