@@ -78,8 +78,22 @@ pub fn nms3d_minmax(vol: &[Plane]) -> Vec<u8> {
         // SAFETY: unit u writes row (s, y) of the mask only.
         let out = unsafe { std::slice::from_raw_parts_mut(mp.at((s * h + y) * w), w) };
         let c = vol[s].row(y);
+        // Screen with the 3×3×3 max / min including the centre (branch-free, vectorisable): only a
+        // voxel equal to its block's max (min) can be a strict maximum (minimum); those few get the
+        // exact 26-neighbour test below, so the mask is unchanged.
+        let (mut hi, mut lo) = (vec![f32::NEG_INFINITY; w], vec![f32::INFINITY; w]);
+        for plane in &vol[s - 1..=s + 1] {
+            let (a, b, cc) = (plane.row(y - 1), plane.row(y), plane.row(y + 1));
+            for x in 0..w {
+                hi[x] = hi[x].max(a[x].max(b[x]).max(cc[x]));
+                lo[x] = lo[x].min(a[x].min(b[x]).min(cc[x]));
+            }
+        }
         'x: for x in 1..w - 1 {
             let v = c[x];
+            if v < hi[x - 1].max(hi[x]).max(hi[x + 1]) && v > lo[x - 1].min(lo[x]).min(lo[x + 1]) {
+                continue;
+            }
             let mut is_max = true;
             let mut is_min = true;
             for ds in 0..3 {
