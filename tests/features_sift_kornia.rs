@@ -10,6 +10,8 @@
 //!   (`cargo test --release --test features_sift_kornia -- --nocapture`);
 //! - bit-identical across thread counts; properties of the helpers.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -279,20 +281,10 @@ fn bit_identical_across_thread_counts_and_runs() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| sift_kornia(&img, &SiftKorniaConfig::default()).unwrap())
     };
-    let bits = |f: &openglue::features::Features| -> Vec<u32> {
-        f.keypoints
-            .iter()
-            .flatten()
-            .chain(f.lafs.iter().flatten().flatten())
-            .chain(&f.responses)
-            .chain(&f.descriptors)
-            .map(|v| v.to_bits())
-            .collect()
-    };
-    let one = bits(&run(1));
+    let one = common::feature_bits(&run(1));
     assert!(one.len() > 1000);
     for t in [2, 1] {
-        assert_eq!(one, bits(&run(t)), "{t} threads");
+        assert_eq!(one, common::feature_bits(&run(t)), "{t} threads");
     }
 }
 

@@ -5,6 +5,8 @@
 //! Rust keypoint (same pipeline) within 0.5 px, 5% in size and 5° in angle whose RootSIFT
 //! descriptor has cosine ≥ 0.95 with cv2's. The test asserts ≥ 90% reproduced per image.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use openglue::features::laf::{laf_orientation, laf_scale};
@@ -137,17 +139,7 @@ fn bit_identical_across_thread_counts_and_runs() {
         let other = run(t);
         // Compare bit patterns (== on f32 would also accept -0.0 vs 0.0).
         assert_eq!(one.keypoints.len(), other.keypoints.len());
-        let bits = |f: &openglue::features::Features| -> Vec<u32> {
-            f.keypoints
-                .iter()
-                .flatten()
-                .chain(f.lafs.iter().flatten().flatten())
-                .chain(&f.responses)
-                .chain(&f.descriptors)
-                .map(|v| v.to_bits())
-                .collect()
-        };
-        assert_eq!(bits(&one), bits(&other), "{t} threads");
+        assert_eq!(common::feature_bits(&one), common::feature_bits(&other), "{t} threads");
     }
 }
 

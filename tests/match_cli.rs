@@ -211,37 +211,24 @@ fn gray_rgba_16_bit_images_and_viz_size() {
     let out = d.join("m.json");
     let viz = d.join("m.png");
     let w = descriptor_only_model(&d);
-    let flags = ["--weights", w.to_str().unwrap(), "--max-keypoints", "128", "--match-threshold", "0"];
-    let o = bin()
-        .arg("match")
-        .arg(&rgba)
-        .arg(&g16)
-        .args(flags)
-        .arg("--output")
-        .arg(&out)
-        .arg("--viz")
-        .arg(&viz)
-        .output()
-        .unwrap();
-    ok(&o);
+    let flags = [
+        "--weights",
+        w.to_str().unwrap(),
+        "--max-keypoints",
+        "128",
+        "--match-threshold",
+        "0",
+        "--viz",
+        viz.to_str().unwrap(),
+    ];
+    ok(&run_match(&rgba, &g16, &flags, &out));
     let r = load(&out);
     let m = check_consistent(&r);
     assert!(m >= 30, "same picture in RGBA and 16-bit grey: {m} matches");
     let png = image::open(&viz).unwrap();
     assert_eq!((png.width(), png.height()), (240 + 240, 160));
     // Grey 8-bit PGM against a smaller JPEG: the viz is padded to the taller image.
-    let o = bin()
-        .arg("match")
-        .arg(&small)
-        .arg(&gray)
-        .args(flags)
-        .arg("--output")
-        .arg(&out)
-        .arg("--viz")
-        .arg(&viz)
-        .output()
-        .unwrap();
-    ok(&o);
+    ok(&run_match(&small, &gray, &flags, &out));
     check_consistent(&load(&out));
     let png = image::open(&viz).unwrap();
     assert_eq!((png.width(), png.height()), (180 + 240, 160));

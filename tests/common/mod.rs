@@ -47,3 +47,17 @@ pub fn random_rotation(rng: &mut SplitMix64, max_angle: f64) -> openglue::geomet
     }
     r
 }
+
+/// Bit patterns of every value of a features file (keypoints, LAFs, responses, descriptors), for
+/// bit-identity checks (`==` on f32 would accept −0.0 for 0.0).
+#[allow(dead_code)]
+pub fn feature_bits(f: &Features) -> Vec<u32> {
+    f.keypoints
+        .iter()
+        .flatten()
+        .chain(f.lafs.iter().flatten().flatten())
+        .chain(&f.responses)
+        .chain(&f.descriptors)
+        .map(|v| v.to_bits())
+        .collect()
+}
