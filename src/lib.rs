@@ -28,6 +28,7 @@ pub mod nn;
 mod parallel;
 pub mod real;
 pub mod safetensors_io;
+pub mod simd;
 
 pub use error::{Error, Result};
 pub use real::Real;

@@ -212,3 +212,27 @@ fn library_errors_instead_of_panics() {
         assert_eq!(sift_opencv(&flat, &SiftOpencvConfig::default()).unwrap().len(), 0, "{w}×{h}");
     }
 }
+
+/// The vectorised sample loops (`src/simd.rs`) give the same bits at every instruction-set level:
+/// `OPENGLUE_SIMD=baseline` / `avx2` force the narrower builds of the same code.
+#[test]
+fn extraction_is_bit_identical_at_every_simd_level() {
+    let d = tmpdir("simd");
+    for features in ["sift-opencv", "sift-kornia"] {
+        let mut outputs = Vec::new();
+        for level in ["baseline", "avx2", "native"] {
+            let out = d.join(format!("{features}-{level}.safetensors"));
+            let o = bin()
+                .arg("extract")
+                .arg(fixture("coffee.png"))
+                .args(["--features", features, "--output"])
+                .arg(&out)
+                .env("OPENGLUE_SIMD", level)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            outputs.push(std::fs::read(&out).unwrap());
+        }
+        assert!(outputs.iter().all(|o| *o == outputs[0]), "{features}: output depends on OPENGLUE_SIMD");
+    }
+}

@@ -40,8 +40,12 @@
 
 use std::sync::Mutex;
 
-use super::pyramid::{cv_round, downsample_nearest_half, gaussian_blur, upsample2_linear, Plane};
+use super::pyramid::{
+    cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool,
+    Plane,
+};
 use crate::parallel::for_each_unit;
+use crate::simd::{max, min};
 
 const N_LAYERS: usize = 3;
 const SIGMA: f32 = 1.6;
@@ -81,10 +85,21 @@ pub struct CvKeypoint {
     packed_octave: i32,
 }
 
-/// The Gaussian pyramid: `octaves[o][i]`, `i in 0..L+3`.
+/// The scale space: per octave the Gaussian images the keypoints live on and the DoG layers.
 pub struct Pyramid {
-    pub gauss: Vec<Vec<Plane>>,
+    /// `gauss[o][i]` is Gaussian image `i + 1` of octave `o`, `i in 0..L`: the layers `1..=L` that
+    /// orientation and descriptor read (images `0`, `L + 1` and `L + 2` only feed the DoG).
+    gauss: Vec<Vec<Plane>>,
+    /// `dog[o][i] = G_{i+1} − G_i`, `i in 0..L+2`.
     pub dog: Vec<Vec<Plane>>,
+}
+
+impl Pyramid {
+    /// Gaussian image `layer` (`1..=L`) of octave `o`.
+    #[inline]
+    pub fn gaussian(&self, o: usize, layer: usize) -> &Plane {
+        &self.gauss[o][layer - 1]
+    }
 }
 
 /// Builds OpenCV's Gaussian and DoG pyramids from an 8-bit-valued grey image (row-major
@@ -94,6 +109,7 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
     let dbl = upsample2_linear(&src);
     let sig_diff = (SIGMA * SIGMA - INIT_SIGMA * INIT_SIGMA * 4.0).max(0.01).sqrt();
     let base = gaussian_blur(&dbl, sig_diff as f64);
+    drop(dbl);
     let n_oct = (cv_round((base.w.min(base.h) as f64).ln() / 2f64.ln() - 2.0) + 1).max(1) as usize;
     let sigma = SIGMA as f64;
     let k = 2f64.powf(1.0 / N_LAYERS as f64);
@@ -103,43 +119,44 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
         let total = prev * k;
         *s = (total * total - prev * prev).sqrt();
     }
+    let mut pool = BufferPool::default();
     let mut gauss: Vec<Vec<Plane>> = Vec::with_capacity(n_oct);
+    let mut dog: Vec<Vec<Plane>> = Vec::with_capacity(n_oct);
     let mut first = Some(base);
     for o in 0..n_oct {
         let start = if o == 0 {
             first.take().unwrap()
         } else {
-            let prev = &gauss[o - 1][N_LAYERS];
+            let prev = &gauss[o - 1][N_LAYERS - 1];
             if prev.w < 2 || prev.h < 2 {
                 break;
             }
             downsample_nearest_half(prev)
         };
-        let mut layers = Vec::with_capacity(N_LAYERS + 3);
-        layers.push(start);
-        for s in sig.iter().skip(1) {
-            let next = gaussian_blur(layers.last().unwrap(), *s);
-            layers.push(next);
+        let mut kept = Vec::with_capacity(N_LAYERS);
+        let mut diffs = Vec::with_capacity(N_LAYERS + 2);
+        let mut current = start;
+        for (i, s) in sig.iter().enumerate().skip(1) {
+            // G_i from G_{i−1}, and D_{i−1} = G_i − G_{i−1} with it.
+            let (next, d) = gaussian_blur_and_difference(&current, *s, &mut pool);
+            diffs.push(d);
+            let done = std::mem::replace(&mut current, next);
+            if (1..=N_LAYERS).contains(&(i - 1)) {
+                kept.push(done);
+            } else {
+                pool.give(done.data);
+            }
         }
-        gauss.push(layers);
+        pool.give(current.data);
+        gauss.push(kept);
+        dog.push(diffs);
     }
-    let dog = gauss
-        .iter()
-        .map(|g| {
-            (0..N_LAYERS + 2)
-                .map(|i| Plane {
-                    w: g[i].w,
-                    h: g[i].h,
-                    data: g[i + 1].data.iter().zip(&g[i].data).map(|(a, b)| a - b).collect(),
-                })
-                .collect()
-        })
-        .collect();
     Pyramid { gauss, dog }
 }
 
-/// OpenCV's `fastAtan2(y, x)` in degrees, `[0, 360]`.
-#[inline]
+/// OpenCV's `fastAtan2(y, x)` in degrees, `[0, 360]`. Written with selects instead of branches so
+/// that sample loops using it vectorise (the same operations either way).
+#[inline(always)]
 pub fn fast_atan2_deg(y: f32, x: f32) -> f32 {
     const R2D: f32 = (180.0 / std::f64::consts::PI) as f32;
     let p1 = 0.999_787_84_f32 * R2D;
@@ -148,23 +165,18 @@ pub fn fast_atan2_deg(y: f32, x: f32) -> f32 {
     let p7 = -0.044_326_556_f32 * R2D;
     let eps = f64::EPSILON as f32;
     let (ax, ay) = (x.abs(), y.abs());
-    let mut a;
-    if ax >= ay {
-        let c = ay / (ax + eps);
-        let c2 = c * c;
-        a = (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c;
-    } else {
-        let c = ax / (ay + eps);
-        let c2 = c * c;
-        a = 90.0 - (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c;
-    }
-    if x < 0.0 {
-        a = 180.0 - a;
-    }
+    let steep = ax < ay;
+    let (num, den) = if steep { (ax, ay) } else { (ay, ax) };
+    let c = num / (den + eps);
+    let c2 = c * c;
+    let t = (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c;
+    let a = if steep { 90.0 - t } else { t };
+    let a = if x < 0.0 { 180.0 - a } else { a };
     if y < 0.0 {
-        a = 360.0 - a;
+        360.0 - a
+    } else {
+        a
     }
-    a
 }
 
 #[inline]
@@ -288,36 +300,108 @@ fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> [f32; 3] {
     ]
 }
 
+/// Lanes per block of the sample loops: the rows are padded to a multiple of it so that every block
+/// is a fixed-size, fully vectorised loop (rows hold ≤ 2·radius + 1 samples, often fewer than 64).
+const LANES: usize = 16;
+const LANE_INDEX: [f32; LANES] = [0., 1., 2., 3., 4., 5., 6., 7., 8., 9., 10., 11., 12., 13., 14., 15.];
+
+/// Buffers for the sample loops of the orientation histogram and the descriptor.
+#[derive(Default)]
+pub struct SampleScratch {
+    rows: RowCopies,
+    out: SampleRows,
+}
+
+/// Per-sample outputs of one row.
+#[derive(Default)]
+struct SampleRows {
+    v: [Vec<f32>; 4],
+    ok: Vec<bool>,
+}
+
+impl SampleRows {
+    /// Output rows of `padded` samples.
+    fn get(&mut self, padded: usize) -> ([&mut [f32]; 4], &mut [bool]) {
+        for v in &mut self.v {
+            v.resize(padded, 0.0);
+        }
+        self.ok.resize(padded, false);
+        let [a, b, c, d] = &mut self.v;
+        ([&mut a[..padded], &mut b[..padded], &mut c[..padded], &mut d[..padded]], &mut self.ok[..padded])
+    }
+}
+
+/// Zero-padded copies of image rows, for the rare rows whose padded sample run would run past the
+/// end of the plane.
+#[derive(Default)]
+struct RowCopies {
+    mid: Vec<f32>,
+    up: Vec<f32>,
+    dn: Vec<f32>,
+}
+
+impl RowCopies {
+    /// The inputs of one row of gradient samples at columns `x0..x0 + count` of row `y`, padded to a
+    /// multiple of [`LANES`] (returned): `[row y from column x0 − 1 (padded + 2 values), row y − 1
+    /// from x0, row y + 1 from x0]`. Values past `count` are whatever follows in the plane (the
+    /// callers ignore those lanes). `1 ≤ x0`, `x0 + count < w`, `1 ≤ y < h − 1`.
+    fn get<'a>(&'a mut self, img: &'a Plane, y: usize, x0: usize, count: usize) -> ([&'a [f32]; 3], usize) {
+        let padded = count.next_multiple_of(LANES);
+        let (w, data) = (img.w, &img.data[..]);
+        let (m0, u0, d0) = (y * w + x0 - 1, (y - 1) * w + x0, (y + 1) * w + x0);
+        if d0 + padded <= data.len() {
+            return ([&data[m0..m0 + padded + 2], &data[u0..u0 + padded], &data[d0..d0 + padded]], padded);
+        }
+        let fill = |buf: &mut Vec<f32>, src: &[f32], len: usize| {
+            buf.clear();
+            buf.extend_from_slice(src);
+            buf.resize(len, 0.0);
+        };
+        fill(&mut self.mid, &data[m0..m0 + count + 2], padded + 2);
+        fill(&mut self.up, &data[u0..u0 + count], padded);
+        fill(&mut self.dn, &data[d0..d0 + count], padded);
+        ([&self.mid[..], &self.up[..], &self.dn[..]], padded)
+    }
+}
+
 /// Step 5: the smoothed 36-bin histogram at integer `(x, y)`; returns its maximum.
-fn orientation_hist(img: &Plane, x: usize, y: usize, radius: i64, sigma: f32, hist: &mut [f32; ORI_HIST_BINS]) -> f32 {
+fn orientation_hist(
+    img: &Plane,
+    x: usize,
+    y: usize,
+    radius: i64,
+    sigma: f32,
+    hist: &mut [f32; ORI_HIST_BINS],
+    scratch: &mut SampleScratch,
+) -> f32 {
     let n = ORI_HIST_BINS;
     let expf_scale = -1.0f32 / (2.0 * sigma * sigma);
     let mut temp = [0f32; ORI_HIST_BINS + 4];
     let (w, h) = (img.w as i64, img.h as i64);
+    let (x, y) = (x as i64, y as i64);
     for i in -radius..=radius {
-        let yy = y as i64 + i;
+        let yy = y + i;
         if yy <= 0 || yy >= h - 1 {
             continue;
         }
-        for j in -radius..=radius {
-            let xx = x as i64 + j;
-            if xx <= 0 || xx >= w - 1 {
-                continue;
-            }
-            let (xu, yu) = (xx as usize, yy as usize);
-            let dx = img.at(xu + 1, yu) - img.at(xu - 1, yu);
-            let dy = img.at(xu, yu - 1) - img.at(xu, yu + 1);
-            let wgt = (((i * i + j * j) as f32) * expf_scale).exp();
-            let ori = fast_atan2_deg(dy, dx);
-            let mag = (dx * dx + dy * dy).sqrt();
-            let mut bin = round_f32((n as f32 / 360.0) * ori);
+        // Columns x + j inside 1..w − 1.
+        let (j0, j1) = ((-radius).max(1 - x), radius.min(w - 2 - x));
+        if j0 > j1 {
+            continue;
+        }
+        let count = (j1 - j0 + 1) as usize;
+        let (rows, padded) = scratch.rows.get(img, yy as usize, (x + j0) as usize, count);
+        let ([wmag, ori, _, _], _) = scratch.out.get(padded);
+        orientation_samples(rows, (i * i) as f32, j0 as f32, expf_scale, wmag, ori);
+        for (&wm, &o) in wmag[..count].iter().zip(&ori[..count]) {
+            let mut bin = round_f32((n as f32 / 360.0) * o);
             if bin >= n as i32 {
                 bin -= n as i32;
             }
             if bin < 0 {
                 bin += n as i32;
             }
-            temp[bin as usize + 2] += wgt * mag;
+            temp[bin as usize + 2] += wm;
         }
     }
     temp[1] = temp[n + 1];
@@ -333,6 +417,29 @@ fn orientation_hist(img: &Plane, x: usize, y: usize, radius: i64, sigma: f32, hi
     maxval
 }
 
+crate::simd::multiversion! {
+    /// One row of orientation samples (a multiple of [`LANES`]): `rows = [row y (from column
+    /// x0 − 1), row y − 1, row y + 1 (from x0)]`; sample `k` is column `x0 + k`, offset `j = j0 + k`
+    /// from the centre, `i2 = i²`.
+    /// `wmag[k]` = Gaussian weight × gradient magnitude, `ori[k]` = gradient angle in degrees.
+    fn orientation_samples(rows: [&[f32]; 3], i2: f32, j0: f32, expf_scale: f32, wmag: &mut [f32], ori: &mut [f32]) {
+        let [mid, up, dn] = rows;
+        for b in (0..wmag.len()).step_by(LANES) {
+            let jb = j0 + b as f32;
+            let (wmag, ori) = (&mut wmag[b..b + LANES], &mut ori[b..b + LANES]);
+            let (mid, up, dn) = (&mid[b..b + LANES + 2], &up[b..b + LANES], &dn[b..b + LANES]);
+            for l in 0..LANES {
+                let dx = mid[l + 2] - mid[l];
+                let dy = up[l] - dn[l];
+                let j = jb + LANE_INDEX[l];
+                let wgt = crate::simd::exp_f32((i2 + j * j) * expf_scale);
+                ori[l] = fast_atan2_deg(dy, dx);
+                wmag[l] = wgt * (dx * dx + dy * dy).sqrt();
+            }
+        }
+    }
+}
+
 /// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
 /// and where its orientation histogram is taken.
 #[derive(Debug, Clone, Copy)]
@@ -346,7 +453,7 @@ pub struct Candidate {
 /// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response
 /// descending, octave descending; the angle is not known yet).
 pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
-    // Work units: (octave, layer, band of 32 rows).
+    // Work units: (octave, band of 32 rows), all layers.
     const ROWS: usize = 32;
     let mut units = Vec::new();
     for (o, dog) in pyr.dog.iter().enumerate() {
@@ -354,28 +461,43 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
         if h <= 2 * IMG_BORDER || dog[0].w <= 2 * IMG_BORDER {
             continue;
         }
-        for layer in 1..=N_LAYERS {
-            let mut r = IMG_BORDER;
-            while r < h - IMG_BORDER {
-                units.push((o, layer, r, (r + ROWS).min(h - IMG_BORDER)));
-                r += ROWS;
-            }
+        let mut r = IMG_BORDER;
+        while r < h - IMG_BORDER {
+            units.push((o, r, (r + ROWS).min(h - IMG_BORDER)));
+            r += ROWS;
         }
     }
     let slots: Vec<Mutex<Vec<Candidate>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
     for_each_unit(units.len(), |u| {
-        let (o, layer, r0, r1) = units[u];
+        let (o, r0, r1) = units[u];
         let dog = &pyr.dog[o];
-        let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
-        let w = cur.w;
+        let w = dog[0].w;
         let mut out = Vec::new();
+        // Per DoG layer, the max / min of the 3×3 block around each pixel of the current row.
+        let mut hi = vec![vec![0f32; w]; N_LAYERS + 2];
+        let mut lo = vec![vec![0f32; w]; N_LAYERS + 2];
+        let mut pass = vec![false; w];
+        let mut col = vec![0f32; 2 * w];
         for r in r0..r1 {
-            for c in IMG_BORDER..w - IMG_BORDER {
-                if !is_extremum(cur.at(c, r), c, r, cur, prev, next) {
-                    continue;
-                }
-                if let Some((kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) {
-                    out.push(Candidate { kp, at: (l1, r1_, c1) });
+            for (p, plane) in dog.iter().enumerate() {
+                block_extremes(plane, r, &mut col, &mut hi[p], &mut lo[p]);
+            }
+            for layer in 1..=N_LAYERS {
+                // Screen with the 3×3×3 max / min including the centre (branch-free, vectorised):
+                // `v ≥` all 26 neighbours implies that `v` is the block's max (`≤` all: its min).
+                // Only the few voxels that pass get the exact test, so the candidates are unchanged.
+                let row = dog[layer].row(r);
+                let his = [&hi[layer - 1][..], &hi[layer][..], &hi[layer + 1][..]];
+                let los = [&lo[layer - 1][..], &lo[layer][..], &lo[layer + 1][..]];
+                screen_row(row, his, los, IMG_BORDER, w - IMG_BORDER, &mut pass);
+                let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+                for c in IMG_BORDER..w - IMG_BORDER {
+                    if !pass[c] || !is_extremum(row[c], c, r, cur, prev, next) {
+                        continue;
+                    }
+                    if let Some((kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) {
+                        out.push(Candidate { kp, at: (l1, r1_, c1) });
+                    }
                 }
             }
         }
@@ -385,6 +507,40 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
     // Candidates all have angle 0, so this is step 6's order without the angle key.
     cands.sort_by(|a, b| opencv_order(&a.kp, &b.kp));
     cands
+}
+
+/// `hi[x]` / `lo[x]`: max / min of `plane` over rows `r − 1..=r + 1`, columns `x − 1..=x + 1`, for
+/// `x in 1..w − 1` (`1 ≤ r < h − 1`); `col` is scratch of `2w` values.
+fn block_extremes(plane: &Plane, r: usize, col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
+    block_extremes_rows([plane.row(r - 1), plane.row(r), plane.row(r + 1)], col, hi, lo);
+}
+
+crate::simd::multiversion! {
+    fn block_extremes_rows(rows: [&[f32]; 3], col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
+        let [a, b, c] = rows;
+        let w = a.len();
+        let (col_hi, col_lo) = col.split_at_mut(w);
+        for x in 0..w {
+            col_hi[x] = max(max(a[x], b[x]), c[x]);
+            col_lo[x] = min(min(a[x], b[x]), c[x]);
+        }
+        for x in 1..w - 1 {
+            hi[x] = max(max(col_hi[x - 1], col_hi[x]), col_hi[x + 1]);
+            lo[x] = min(min(col_lo[x - 1], col_lo[x]), col_lo[x + 1]);
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// `pass[x]`: `v[x]` is the max or the min of its 3×3×3 block (`hi`, `lo`: the 3×3 block extremes
+    /// of the layers below, at and above), for `x in from..to`.
+    fn screen_row(v: &[f32], hi: [&[f32]; 3], lo: [&[f32]; 3], from: usize, to: usize, pass: &mut [bool]) {
+        let ([h0, h1, h2], [l0, l1, l2]) = (hi, lo);
+        for x in from..to {
+            let (bh, bl) = (max(max(h0[x], h1[x]), h2[x]), min(min(l0[x], l1[x]), l2[x]));
+            pass[x] = (v[x] >= bh) | (v[x] <= bl);
+        }
+    }
 }
 
 /// Step 6's sort (OpenCV's `KeypointGreater`): x, y, size descending, angle, response descending,
@@ -401,19 +557,20 @@ fn opencv_order(a: &CvKeypoint, b: &CvKeypoint) -> std::cmp::Ordering {
 
 /// Step 5: the orientations (degrees, OpenCV's convention) candidate `c` produces, in histogram
 /// bin order; empty when its smoothed histogram has no strict local peak.
-pub fn orientations(pyr: &Pyramid, c: &Candidate, angles: &mut Vec<f32>) {
+pub fn orientations(pyr: &Pyramid, c: &Candidate, angles: &mut Vec<f32>, scratch: &mut SampleScratch) {
     angles.clear();
     let o = c.kp.pyr_octave;
     let (l1, r1, c1) = c.at;
     let scl_octv = c.kp.size * 0.5 / (1u32 << o) as f32;
     let mut hist = [0f32; ORI_HIST_BINS];
     let omax = orientation_hist(
-        &pyr.gauss[o][l1],
+        pyr.gaussian(o, l1),
         c1,
         r1,
         round_f32(ORI_RADIUS * scl_octv) as i64,
         ORI_SIG_FCTR * scl_octv,
         &mut hist,
+        scratch,
     );
     let mag_thr = omax * ORI_PEAK_RATIO;
     let n = ORI_HIST_BINS;
@@ -453,8 +610,9 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
     for_each_unit(slots.len(), |u| {
         let mut out = Vec::new();
         let mut angles = Vec::new();
+        let mut scratch = SampleScratch::default();
         for c in &cands[u * CHUNK..((u + 1) * CHUNK).min(cands.len())] {
-            orientations(pyr, c, &mut angles);
+            orientations(pyr, c, &mut angles, &mut scratch);
             out.extend(angles.iter().map(|&angle| CvKeypoint { angle, ..c.kp }));
         }
         *slots[u].lock().unwrap() = out;
@@ -481,8 +639,9 @@ pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::error::Res
     let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
     let mut angle_of = vec![0f32; cands.len()];
     let mut angles = Vec::new();
+    let mut scratch = SampleScratch::default();
     let keep = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |i| {
-        orientations(pyr, &cands[i], &mut angles);
+        orientations(pyr, &cands[i], &mut angles, &mut scratch);
         match angles.iter().copied().min_by(f32::total_cmp) {
             Some(a) => {
                 angle_of[i] = a;
@@ -516,21 +675,21 @@ fn is_extremum(v: f32, c: usize, r: usize, cur: &Plane, prev: &Plane, next: &Pla
 }
 
 /// Step 7: the 128 descriptor values (integers 0..=255 as f32) of keypoint `kp` into `dst`.
-pub fn describe(pyr: &Pyramid, kp: &CvKeypoint, dst: &mut [f32]) {
+pub fn describe(pyr: &Pyramid, kp: &CvKeypoint, dst: &mut [f32], scratch: &mut SampleScratch) {
     // Back to octave coordinates: OpenCV's octave = pyr_octave − 1, scale 2^(1 − pyr_octave).
     let octave = kp.pyr_octave as i32 - 1;
     let scale = if octave >= 0 { 1.0 / (1u32 << octave) as f32 } else { (1u32 << (-octave)) as f32 };
     let size = kp.size * scale;
     let ptf = [kp.pt[0] * scale, kp.pt[1] * scale];
-    let img = &pyr.gauss[kp.pyr_octave][kp.layer];
+    let img = pyr.gaussian(kp.pyr_octave, kp.layer);
     let mut angle = 360.0 - kp.angle;
     if (angle - 360.0).abs() < f32::EPSILON {
         angle = 0.0;
     }
-    calc_descriptor(img, ptf, angle, size * 0.5, dst);
+    calc_descriptor(img, ptf, angle, size * 0.5, dst, scratch);
 }
 
-fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f32]) {
+fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f32], scratch: &mut SampleScratch) {
     let d = DESCR_WIDTH as i64;
     let n = DESCR_HIST_BINS;
     let pt = [round_f32(ptf[0]) as i64, round_f32(ptf[1]) as i64];
@@ -546,71 +705,34 @@ fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f3
     sin_t /= hist_width;
     let du = DESCR_WIDTH;
     let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_HIST_BINS + 2)];
-    let half = (d / 2) as f32;
+    let consts = DescriptorConsts { cos_t, sin_t, exp_scale, ori, bins_per_rad };
     for i in -radius..=radius {
-        for j in -radius..=radius {
-            let (jf, if_) = (j as f32, i as f32);
-            let c_rot = jf * cos_t - if_ * sin_t;
-            let r_rot = jf * sin_t + if_ * cos_t;
-            let mut rbin = r_rot + half - 0.5;
-            let mut cbin = c_rot + half - 0.5;
-            let (r, c) = (pt[1] + i, pt[0] + j);
-            if !(rbin > -1.0
-                && rbin < d as f32
-                && cbin > -1.0
-                && cbin < d as f32
-                && r > 0
-                && r < rows - 1
-                && c > 0
-                && c < cols - 1)
-            {
-                continue;
-            }
-            let (ru, cu) = (r as usize, c as usize);
-            let dx = img.at(cu + 1, ru) - img.at(cu - 1, ru);
-            let dy = img.at(cu, ru - 1) - img.at(cu, ru + 1);
-            let wgt = ((c_rot * c_rot + r_rot * r_rot) * exp_scale).exp();
-            let o = fast_atan2_deg(dy, dx);
-            let mag = (dx * dx + dy * dy).sqrt() * wgt;
-            let mut obin = (o - ori) * bins_per_rad;
-            let r0 = rbin.floor();
-            let c0 = cbin.floor();
-            let o0f = obin.floor();
-            rbin -= r0;
-            cbin -= c0;
-            obin -= o0f;
-            let (r0, c0) = (r0 as i64, c0 as i64);
-            let mut o0 = o0f as i64;
-            if o0 < 0 {
-                o0 += n as i64;
-            }
-            if o0 >= n as i64 {
-                o0 -= n as i64;
-            }
-            let v_r1 = mag * rbin;
-            let v_r0 = mag - v_r1;
-            let v_rc11 = v_r1 * cbin;
-            let v_rc10 = v_r1 - v_rc11;
-            let v_rc01 = v_r0 * cbin;
-            let v_rc00 = v_r0 - v_rc01;
-            let v_rco111 = v_rc11 * obin;
-            let v_rco110 = v_rc11 - v_rco111;
-            let v_rco101 = v_rc10 * obin;
-            let v_rco100 = v_rc10 - v_rco101;
-            let v_rco011 = v_rc01 * obin;
-            let v_rco010 = v_rc01 - v_rco011;
-            let v_rco001 = v_rc00 * obin;
-            let v_rco000 = v_rc00 - v_rco001;
-            let idx = (((r0 + 1) as usize * (du + 2) + (c0 + 1) as usize) * (n + 2)) + o0 as usize;
-            hist[idx] += v_rco000;
-            hist[idx + 1] += v_rco001;
-            hist[idx + (n + 2)] += v_rco010;
-            hist[idx + (n + 3)] += v_rco011;
-            hist[idx + (du + 2) * (n + 2)] += v_rco100;
-            hist[idx + (du + 2) * (n + 2) + 1] += v_rco101;
-            hist[idx + (du + 3) * (n + 2)] += v_rco110;
-            hist[idx + (du + 3) * (n + 2) + 1] += v_rco111;
+        let r = pt[1] + i;
+        if r <= 0 || r >= rows - 1 {
+            continue;
         }
+        // Columns pt.x + j inside 1..cols − 1, and offsets j that can fall inside the cells
+        // (`rbin = j·sin + i·cos + d/2 − ½` and `cbin = j·cos − i·sin + d/2 − ½` in (−1, d)),
+        // widened by a sample for rounding; the exact test per sample decides.
+        let (mut j0, mut j1) = ((-radius).max(1 - pt[0]), radius.min(cols - 2 - pt[0]));
+        let (lo, hi) = (-1.0 - (d / 2) as f32 + 0.5, d as f32 - (d / 2) as f32 + 0.5);
+        for (slope, offset) in [(sin_t, i as f32 * cos_t), (cos_t, -(i as f32) * sin_t)] {
+            if slope.abs() > 1e-6 {
+                let (a, b) = ((lo - offset) / slope, (hi - offset) / slope);
+                let (a, b) = (a.min(b), a.max(b));
+                j0 = j0.max(a.floor() as i64 - 1);
+                j1 = j1.min(b.ceil() as i64 + 1);
+            }
+        }
+        if j0 > j1 {
+            continue;
+        }
+        let count = (j1 - j0 + 1) as usize;
+        let (rows, padded) = scratch.rows.get(img, r as usize, (pt[0] + j0) as usize, count);
+        let (out, ok) = scratch.out.get(padded);
+        descriptor_samples(rows, i as f32, j0 as f32, &consts, out, ok);
+        let ([rbin, cbin, obin, mag], ok) = scratch.out.get(padded);
+        descriptor_accumulate([&rbin[..count], &cbin[..count], &obin[..count], &mag[..count]], &ok[..count], &mut hist);
     }
     for i in 0..du {
         for j in 0..du {
@@ -636,6 +758,105 @@ fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f3
     }
 }
 
+/// The per-keypoint constants of [`descriptor_samples`].
+struct DescriptorConsts {
+    /// `cos θ / hist_width`, `sin θ / hist_width`.
+    cos_t: f32,
+    sin_t: f32,
+    /// `−1 / (0.5·d²)`.
+    exp_scale: f32,
+    /// Keypoint angle, degrees.
+    ori: f32,
+    bins_per_rad: f32,
+}
+
+crate::simd::multiversion! {
+    /// One row `i` of descriptor samples (a multiple of [`LANES`]): `rows = [row (from column
+    /// c0 − 1), row − 1, row + 1 (from c0)]`; sample `k` is column `c0 + k`, offset `j = j0 + k`. Writes the (row, column,
+    /// orientation) bin coordinates, the weighted magnitude and whether the sample falls inside the
+    /// 4×4 cells (`out = [rbin, cbin, obin, mag]`).
+    fn descriptor_samples(rows: [&[f32]; 3], i: f32, j0: f32, k: &DescriptorConsts, out: [&mut [f32]; 4], ok: &mut [bool]) {
+        let [mid, up, dn] = rows;
+        let [rbin, cbin, obin, mag] = out;
+        let d = DESCR_WIDTH as f32;
+        let half = (DESCR_WIDTH / 2) as f32;
+        for b in (0..ok.len()).step_by(LANES) {
+            let jb = j0 + b as f32;
+            let (mid, up, dn) = (&mid[b..b + LANES + 2], &up[b..b + LANES], &dn[b..b + LANES]);
+            let ok = &mut ok[b..b + LANES];
+            let (rbin, cbin) = (&mut rbin[b..b + LANES], &mut cbin[b..b + LANES]);
+            let (obin, mag) = (&mut obin[b..b + LANES], &mut mag[b..b + LANES]);
+            for l in 0..LANES {
+                let j = jb + LANE_INDEX[l];
+                let c_rot = j * k.cos_t - i * k.sin_t;
+                let r_rot = j * k.sin_t + i * k.cos_t;
+                let rb = r_rot + half - 0.5;
+                let cb = c_rot + half - 0.5;
+                ok[l] = (rb > -1.0) & (rb < d) & (cb > -1.0) & (cb < d);
+                let dx = mid[l + 2] - mid[l];
+                let dy = up[l] - dn[l];
+                let wgt = crate::simd::exp_f32((c_rot * c_rot + r_rot * r_rot) * k.exp_scale);
+                let o = fast_atan2_deg(dy, dx);
+                rbin[l] = rb;
+                cbin[l] = cb;
+                obin[l] = (o - k.ori) * k.bins_per_rad;
+                mag[l] = (dx * dx + dy * dy).sqrt() * wgt;
+            }
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// Trilinear accumulation of one row of samples into the `(d+2)×(d+2)×(n+2)` histogram.
+    fn descriptor_accumulate(samples: [&[f32]; 4], ok: &[bool], hist: &mut [f32]) {
+        let [rbin, cbin, obin, mag] = samples;
+        let (du, n) = (DESCR_WIDTH, DESCR_HIST_BINS);
+        for x in 0..ok.len() {
+            if !ok[x] {
+                continue;
+            }
+            let (mut rb, mut cb, mut ob, mag) = (rbin[x], cbin[x], obin[x], mag[x]);
+            let r0 = rb.floor();
+            let c0 = cb.floor();
+            let o0f = ob.floor();
+            rb -= r0;
+            cb -= c0;
+            ob -= o0f;
+            let (r0, c0) = (r0 as i64, c0 as i64);
+            let mut o0 = o0f as i64;
+            if o0 < 0 {
+                o0 += n as i64;
+            }
+            if o0 >= n as i64 {
+                o0 -= n as i64;
+            }
+            let v_r1 = mag * rb;
+            let v_r0 = mag - v_r1;
+            let v_rc11 = v_r1 * cb;
+            let v_rc10 = v_r1 - v_rc11;
+            let v_rc01 = v_r0 * cb;
+            let v_rc00 = v_r0 - v_rc01;
+            let v_rco111 = v_rc11 * ob;
+            let v_rco110 = v_rc11 - v_rco111;
+            let v_rco101 = v_rc10 * ob;
+            let v_rco100 = v_rc10 - v_rco101;
+            let v_rco011 = v_rc01 * ob;
+            let v_rco010 = v_rc01 - v_rco011;
+            let v_rco001 = v_rc00 * ob;
+            let v_rco000 = v_rc00 - v_rco001;
+            let idx = (((r0 + 1) as usize * (du + 2) + (c0 + 1) as usize) * (n + 2)) + o0 as usize;
+            hist[idx] += v_rco000;
+            hist[idx + 1] += v_rco001;
+            hist[idx + (n + 2)] += v_rco010;
+            hist[idx + (n + 3)] += v_rco011;
+            hist[idx + (du + 2) * (n + 2)] += v_rco100;
+            hist[idx + (du + 2) * (n + 2) + 1] += v_rco101;
+            hist[idx + (du + 3) * (n + 2)] += v_rco110;
+            hist[idx + (du + 3) * (n + 2) + 1] += v_rco111;
+        }
+    }
+}
+
 /// Descriptors of `kps` (row-major `(N, 128)`), in fixed units of 64 keypoints.
 pub fn describe_all(pyr: &Pyramid, kps: &[CvKeypoint]) -> Vec<f32> {
     const UNIT: usize = 64;
@@ -643,10 +864,11 @@ pub fn describe_all(pyr: &Pyramid, kps: &[CvKeypoint]) -> Vec<f32> {
     let p = crate::parallel::SharedMut(out.as_mut_ptr());
     for_each_unit(kps.len().div_ceil(UNIT), |u| {
         let end = ((u + 1) * UNIT).min(kps.len());
+        let mut scratch = SampleScratch::default();
         for (i, kp) in kps.iter().enumerate().take(end).skip(u * UNIT) {
             // SAFETY: keypoint i writes its own 128 values only.
             let dst = unsafe { std::slice::from_raw_parts_mut(p.at(i * DESCRIPTOR_DIM), DESCRIPTOR_DIM) };
-            describe(pyr, kp, dst);
+            describe(pyr, kp, dst, &mut scratch);
         }
     });
     out

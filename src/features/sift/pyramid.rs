@@ -88,12 +88,58 @@ pub fn gaussian_kernel(sigma: f64) -> Vec<f32> {
 
 const BAND: usize = 64;
 
+/// Reusable f32 buffers. A pyramid of a 960×720 photo touches well over 100 MB; memory fresh from
+/// the allocator page-faults on first touch (measured: ~20% of the single-thread extraction time
+/// was system time), so planes that are no longer needed are handed back and reused.
+#[derive(Default)]
+pub struct BufferPool {
+    free: Vec<Vec<f32>>,
+}
+
+impl BufferPool {
+    /// A buffer of `len` values with unspecified contents (callers overwrite all of it): the
+    /// smallest free one that is large enough, else a new one.
+    pub fn take(&mut self, len: usize) -> Vec<f32> {
+        let best = (0..self.free.len()).filter(|&i| self.free[i].capacity() >= len).min_by_key(|&i| self.free[i].capacity());
+        match best {
+            Some(i) => {
+                let mut v = self.free.swap_remove(i);
+                v.truncate(len);
+                v.resize(len, 0.0);
+                v
+            }
+            // calloc'ed: pages are mapped lazily, by whichever work unit writes them first.
+            None => vec![0f32; len],
+        }
+    }
+
+    /// Returns a buffer to the pool.
+    pub fn give(&mut self, v: Vec<f32>) {
+        self.free.push(v);
+    }
+}
+
 /// Separable Gaussian blur with OpenCV's kernel and `BORDER_REFLECT_101`.
 pub fn gaussian_blur(src: &Plane, sigma: f64) -> Plane {
+    let mut pool = BufferPool::default();
+    blur_impl(src, sigma, &mut pool, None)
+}
+
+/// [`gaussian_blur`] of `src`, together with the difference `blurred − src` (a DoG layer),
+/// computed band by band while the blurred rows are still in cache. Buffers come from `pool`.
+pub fn gaussian_blur_and_difference(src: &Plane, sigma: f64, pool: &mut BufferPool) -> (Plane, Plane) {
+    let mut diff = pool.take(src.w * src.h);
+    let blurred = blur_impl(src, sigma, pool, Some(&mut diff));
+    (blurred, Plane { w: src.w, h: src.h, data: diff })
+}
+
+fn blur_impl(src: &Plane, sigma: f64, pool: &mut BufferPool, diff: Option<&mut Vec<f32>>) -> Plane {
     let k = gaussian_kernel(sigma);
     let r = k.len() / 2;
+    // Taps from the centre outwards: side[0] = k_r, side[j] = k_{r+j}.
+    let side = &k[r..];
     let (w, h) = (src.w, src.h);
-    let mut tmp = vec![0f32; w * h];
+    let mut tmp = pool.take(w * h);
     let bands = h.div_ceil(BAND);
     // Row pass.
     let tp = SharedMut(tmp.as_mut_ptr());
@@ -102,49 +148,82 @@ pub fn gaussian_blur(src: &Plane, sigma: f64) -> Plane {
         let mut padded = vec![0f32; w + 2 * r];
         for y in b * BAND..((b + 1) * BAND).min(h) {
             let row = src.row(y);
-            for (p, &i) in padded.iter_mut().zip(&xidx) {
-                *p = row[i];
+            padded[r..r + w].copy_from_slice(row);
+            for i in (0..r).chain(r + w..w + 2 * r) {
+                padded[i] = row[xidx[i]];
             }
             // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
             let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
-            // out[x] = k_r·p[x+r] + Σ_{j=1..r} k_{r+j}·(p[x+r+j] + p[x+r−j]), accumulated over j
-            // for all x at once (vectorisable; the same operation order per pixel).
-            for (o, &v) in out.iter_mut().zip(&padded[r..r + w]) {
-                *o = k[r] * v;
-            }
-            for j in 1..=r {
-                let kj = k[r + j];
-                let (a, b) = (&padded[r + j..r + j + w], &padded[r - j..r - j + w]);
-                for ((o, &p), &q) in out.iter_mut().zip(a).zip(b) {
-                    *o += kj * (p + q);
-                }
-            }
+            let taps: Vec<(&[f32], &[f32])> = (0..=r).map(|j| (&padded[r + j..r + j + w], &padded[r - j..r - j + w])).collect();
+            symmetric_fir(out, side, &taps);
         }
     });
-    // Column pass.
-    let mut dst = vec![0f32; w * h];
+    // Column pass (and the difference, when asked for).
+    let mut dst = pool.take(w * h);
     let dp = SharedMut(dst.as_mut_ptr());
-    let tmp = &tmp;
+    let diffp = diff.map(|d| SharedMut(d.as_mut_ptr()));
+    let tmp_ref = &tmp;
     for_each_unit(bands, |b| {
+        let tmp = tmp_ref;
         for y in b * BAND..((b + 1) * BAND).min(h) {
-            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst (and diff) only.
             let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
-            let c = &tmp[y * w..(y + 1) * w];
-            for (o, &v) in out.iter_mut().zip(c) {
-                *o = k[r] * v;
-            }
-            for j in 1..=r {
-                let up = reflect101(y as isize - j as isize, h);
-                let dn = reflect101(y as isize + j as isize, h);
-                let (a, bb) = (&tmp[up * w..(up + 1) * w], &tmp[dn * w..(dn + 1) * w]);
-                let kj = k[r + j];
-                for ((o, &p), &q) in out.iter_mut().zip(a).zip(bb) {
-                    *o += kj * (p + q);
+            let taps: Vec<(&[f32], &[f32])> = (0..=r)
+                .map(|j| {
+                    let up = reflect101(y as isize - j as isize, h);
+                    let dn = reflect101(y as isize + j as isize, h);
+                    (&tmp[up * w..(up + 1) * w], &tmp[dn * w..(dn + 1) * w])
+                })
+                .collect();
+            symmetric_fir(out, side, &taps);
+            if let Some(diffp) = diffp {
+                // SAFETY: as for dst.
+                let d = unsafe { std::slice::from_raw_parts_mut(diffp.at(y * w), w) };
+                for ((d, &a), &s) in d.iter_mut().zip(out.iter()).zip(src.row(y)) {
+                    *d = a - s;
                 }
             }
         }
     });
+    pool.give(tmp);
     Plane { w, h, data: dst }
+}
+
+// `out[x] = side[0]·c[x] + Σ_{j=1..r} side[j]·(p_j[x] + m_j[x])`, accumulated in that order for
+// every `x`, where `rows[0].0 = c` and `rows[j] = (p_j, m_j)` are rows of `out.len()` samples. The
+// order of operations per output is fixed, so no vector width changes the result.
+crate::simd::multiversion! {
+    fn symmetric_fir(out: &mut [f32], side: &[f32], rows: &[(&[f32], &[f32])]) {
+        // Blocks of LANES outputs stay in registers across all taps.
+        const LANES: usize = 32;
+        let n = out.len();
+        let r = side.len() - 1;
+        let centre = rows[0].0;
+        let mut x = 0;
+        while x + LANES <= n {
+            let mut acc = [0f32; LANES];
+            let c = &centre[x..x + LANES];
+            for l in 0..LANES {
+                acc[l] = side[0] * c[l];
+            }
+            for j in 1..=r {
+                let kj = side[j];
+                let (p, m) = (&rows[j].0[x..x + LANES], &rows[j].1[x..x + LANES]);
+                for l in 0..LANES {
+                    acc[l] += kj * (p[l] + m[l]);
+                }
+            }
+            out[x..x + LANES].copy_from_slice(&acc);
+            x += LANES;
+        }
+        for x in x..n {
+            let mut acc = side[0] * centre[x];
+            for j in 1..=r {
+                acc += side[j] * (rows[j].0[x] + rows[j].1[x]);
+            }
+            out[x] = acc;
+        }
+    }
 }
 
 /// `cv::resize(src, 2W×2H, INTER_LINEAR)` for a float image.
@@ -167,28 +246,37 @@ pub fn upsample2_linear(src: &Plane) -> Plane {
     };
     let xt: Vec<(usize, f32)> = (0..dw).map(|d| taps(d, w)).collect();
     let mut hor = vec![0f32; dw * h];
-    for y in 0..h {
-        let row = src.row(y);
-        let out = &mut hor[y * dw..(y + 1) * dw];
-        for (o, &(s, a)) in out.iter_mut().zip(&xt) {
-            let next = if a != 0.0 { row[s + 1] } else { 0.0 };
-            *o = row[s] * (1.0 - a) + next * a;
-        }
-    }
-    let mut dst = vec![0f32; dw * dh];
-    for dy in 0..dh {
-        let (s, b) = taps(dy, h);
-        let r0 = &hor[s * dw..(s + 1) * dw];
-        let out = &mut dst[dy * dw..(dy + 1) * dw];
-        if b == 0.0 {
-            out.copy_from_slice(r0);
-        } else {
-            let r1 = &hor[(s + 1) * dw..(s + 2) * dw];
-            for ((o, &p), &q) in out.iter_mut().zip(r0).zip(r1) {
-                *o = p * (1.0 - b) + q * b;
+    let hp = SharedMut(hor.as_mut_ptr());
+    for_each_unit(h.div_ceil(BAND), |b| {
+        for y in b * BAND..((b + 1) * BAND).min(h) {
+            let row = src.row(y);
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of hor only.
+            let out = unsafe { std::slice::from_raw_parts_mut(hp.at(y * dw), dw) };
+            for (o, &(s, a)) in out.iter_mut().zip(&xt) {
+                let next = if a != 0.0 { row[s + 1] } else { 0.0 };
+                *o = row[s] * (1.0 - a) + next * a;
             }
         }
-    }
+    });
+    let mut dst = vec![0f32; dw * dh];
+    let dp = SharedMut(dst.as_mut_ptr());
+    let hor = &hor;
+    for_each_unit(dh.div_ceil(BAND), |b| {
+        for dy in b * BAND..((b + 1) * BAND).min(dh) {
+            let (s, bw) = taps(dy, h);
+            let r0 = &hor[s * dw..(s + 1) * dw];
+            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(dy * dw), dw) };
+            if bw == 0.0 {
+                out.copy_from_slice(r0);
+            } else {
+                let r1 = &hor[(s + 1) * dw..(s + 2) * dw];
+                for ((o, &p), &q) in out.iter_mut().zip(r0).zip(r1) {
+                    *o = p * (1.0 - bw) + q * bw;
+                }
+            }
+        }
+    });
     Plane { w: dw, h: dh, data: dst }
 }
 
