@@ -41,8 +41,7 @@
 use std::sync::Mutex;
 
 use super::pyramid::{
-    cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool,
-    Plane,
+    cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool, Plane,
 };
 use crate::parallel::for_each_unit;
 use crate::simd::{max, min};

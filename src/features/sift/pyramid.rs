@@ -100,7 +100,8 @@ impl BufferPool {
     /// A buffer of `len` values with unspecified contents (callers overwrite all of it): the
     /// smallest free one that is large enough, else a new one.
     pub fn take(&mut self, len: usize) -> Vec<f32> {
-        let best = (0..self.free.len()).filter(|&i| self.free[i].capacity() >= len).min_by_key(|&i| self.free[i].capacity());
+        let best =
+            (0..self.free.len()).filter(|&i| self.free[i].capacity() >= len).min_by_key(|&i| self.free[i].capacity());
         match best {
             Some(i) => {
                 let mut v = self.free.swap_remove(i);
@@ -154,7 +155,8 @@ fn blur_impl(src: &Plane, sigma: f64, pool: &mut BufferPool, diff: Option<&mut V
             }
             // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
             let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
-            let taps: Vec<(&[f32], &[f32])> = (0..=r).map(|j| (&padded[r + j..r + j + w], &padded[r - j..r - j + w])).collect();
+            let taps: Vec<(&[f32], &[f32])> =
+                (0..=r).map(|j| (&padded[r + j..r + j + w], &padded[r - j..r - j + w])).collect();
             symmetric_fir(out, side, &taps);
         }
     });
