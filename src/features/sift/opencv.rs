@@ -632,24 +632,41 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
 /// produces no keypoint and so suppresses nothing. Visiting candidates in response order and
 /// asking for the orientations only of those about to be kept gives the same survivors.
 /// (tests/features_sift_opencv.rs checks the equality on photographs.)
+///
+/// The orientations are computed in parallel for the survivors of a first NMS pass that assumes
+/// every candidate has a peak (almost all do); the real pass then only looks them up, computing the
+/// few it still needs — the result depends only on the candidates, not on the threads.
 pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::error::Result<Vec<CvKeypoint>> {
     let cands = detect_candidates(pyr);
     let pts: Vec<[f32; 2]> = cands.iter().map(|c| halve(c.kp).pt).collect();
     let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
-    let mut angle_of = vec![0f32; cands.len()];
-    let mut angles = Vec::new();
-    let mut scratch = SampleScratch::default();
+    // The smallest angle of each candidate's peaks (None: no peak), once known.
+    let smallest_angle = |i: usize, angles: &mut Vec<f32>, scratch: &mut SampleScratch| {
+        orientations(pyr, &cands[i], angles, scratch);
+        angles.iter().copied().min_by(f32::total_cmp)
+    };
+    let mut angle_of: Vec<Option<Option<f32>>> = vec![None; cands.len()];
+    let likely = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |_| true)?;
+    const CHUNK: usize = 64;
+    let slots: Vec<Mutex<Vec<Option<f32>>>> =
+        (0..likely.len().div_ceil(CHUNK)).map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(slots.len(), |u| {
+        let (mut angles, mut scratch) = (Vec::new(), SampleScratch::default());
+        let found = likely[u * CHUNK..((u + 1) * CHUNK).min(likely.len())]
+            .iter()
+            .map(|&i| smallest_angle(i, &mut angles, &mut scratch))
+            .collect();
+        *slots[u].lock().unwrap() = found;
+    });
+    for (&i, a) in likely.iter().zip(slots.into_iter().flat_map(|s| s.into_inner().unwrap())) {
+        angle_of[i] = Some(a);
+    }
+    let (mut angles, mut scratch) = (Vec::new(), SampleScratch::default());
     let keep = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |i| {
-        orientations(pyr, &cands[i], &mut angles, &mut scratch);
-        match angles.iter().copied().min_by(f32::total_cmp) {
-            Some(a) => {
-                angle_of[i] = a;
-                true
-            }
-            None => false,
-        }
+        let a = *angle_of[i].get_or_insert_with(|| smallest_angle(i, &mut angles, &mut scratch));
+        a.is_some()
     })?;
-    Ok(keep.into_iter().map(|i| halve(CvKeypoint { angle: angle_of[i], ..cands[i].kp })).collect())
+    Ok(keep.into_iter().map(|i| halve(CvKeypoint { angle: angle_of[i].flatten().unwrap(), ..cands[i].kp })).collect())
 }
 
 /// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).

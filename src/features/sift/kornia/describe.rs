@@ -58,50 +58,26 @@ impl Describer {
         let n = PATCH;
         let two_pi = std::f64::consts::TAU as f32;
         let (gx, gy) = gradients(patch, n, false);
-        // Per pixel: its two bins and votes.
-        let mut b0 = vec![0usize; n * n];
-        let mut v0 = vec![0f32; n * n];
-        let mut v1 = vec![0f32; n * n];
+        // Per pixel, its votes for all 8 angle bins (two non-zero): the 8 angle maps interleaved,
+        // so that the pooling below runs the 8 bins as the 8 lanes of one vector. Each lane adds
+        // the same terms in the same (ky, kx) order as a per-bin loop would (the zero votes too),
+        // so the result is the per-bin pooling's, bit for bit.
+        let mut votes = vec![[0f32; ANG]; n * n];
         for k in 0..n * n {
             let (mag, ori) = magnitude_orientation(gx[k], gy[k], 1e-10);
             let mag = mag * self.gk[k];
             let o = (ANG as f32 * ori) / two_pi;
             let f = o.floor();
             let frac = o - f;
-            b0[k] = f.rem_euclid(ANG as f32) as usize % ANG;
-            v0[k] = (1.0 - frac) * mag;
-            v1[k] = frac * mag;
+            let b0 = f.rem_euclid(ANG as f32) as usize % ANG;
+            votes[k][b0] = (1.0 - frac) * mag;
+            votes[k][(b0 + 1) % ANG] = frac * mag;
         }
-        let mut map = vec![0f32; n * n];
+        let mut cells = [[0f32; ANG]; CELLS * CELLS];
+        pool_cells(&votes, &self.pk, &mut cells);
         for a in 0..ANG {
-            for k in 0..n * n {
-                map[k] = if b0[k] == a {
-                    v0[k]
-                } else if (b0[k] + 1) % ANG == a {
-                    v1[k]
-                } else {
-                    0.0
-                };
-            }
-            for cy in 0..CELLS {
-                for cx in 0..CELLS {
-                    let mut acc = 0f32;
-                    for ky in 0..KSIZE {
-                        let y = (STRIDE * cy + ky) as isize - PAD as isize;
-                        if y < 0 || y >= n as isize {
-                            continue;
-                        }
-                        let row = &map[y as usize * n..(y as usize + 1) * n];
-                        let krow = &self.pk[ky * KSIZE..(ky + 1) * KSIZE];
-                        for (kx, &kv) in krow.iter().enumerate() {
-                            let x = (STRIDE * cx + kx) as isize - PAD as isize;
-                            if x >= 0 && x < n as isize {
-                                acc += kv * row[x as usize];
-                            }
-                        }
-                    }
-                    out[a * CELLS * CELLS + cy * CELLS + cx] = acc;
-                }
+            for (c, cell) in cells.iter().enumerate() {
+                out[a * CELLS * CELLS + c] = cell[a];
             }
         }
         l2_normalise(&mut out[..DIM]);
@@ -111,6 +87,36 @@ impl Describer {
             let l1: f32 = out[..DIM].iter().map(|v| v.abs()).sum();
             let l1 = l1.max(1e-12);
             out[..DIM].iter_mut().for_each(|v| *v = (*v / l1 + 1e-10).sqrt());
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// Step 3 for all angle bins at once: `cells[cy·4 + cx][a] = Σ_{ky, kx} k(ky, kx)·votes[y, x][a]`
+    /// with `y = 10cy + ky − 3`, `x = 10cx + kx − 3` inside the patch, summed in (ky, kx) order.
+    fn pool_cells(votes: &[[f32; ANG]], pk: &[f32], cells: &mut [[f32; ANG]; CELLS * CELLS]) {
+        let n = PATCH as isize;
+        for cy in 0..CELLS {
+            for cx in 0..CELLS {
+                let mut acc = [0f32; ANG];
+                for ky in 0..KSIZE {
+                    let y = (STRIDE * cy + ky) as isize - PAD as isize;
+                    if y < 0 || y >= n {
+                        continue;
+                    }
+                    let krow = &pk[ky * KSIZE..(ky + 1) * KSIZE];
+                    for (kx, &kv) in krow.iter().enumerate() {
+                        let x = (STRIDE * cx + kx) as isize - PAD as isize;
+                        if x >= 0 && x < n {
+                            let v = &votes[(y * n + x) as usize];
+                            for a in 0..ANG {
+                                acc[a] += kv * v[a];
+                            }
+                        }
+                    }
+                }
+                cells[cy * CELLS + cx] = acc;
+            }
         }
     }
 }
