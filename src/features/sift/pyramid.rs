@@ -17,6 +17,7 @@
 //! results do not depend on the thread count.
 
 use crate::parallel::{for_each_unit, SharedMut};
+use crate::simd::{max, min};
 
 /// A row-major `(h, w)` f32 image.
 #[derive(Debug, Clone, PartialEq)]
@@ -295,4 +296,39 @@ pub fn downsample_nearest_half(src: &Plane) -> Plane {
         data.extend(xs.iter().map(|&x| row[x]));
     }
     Plane { w: dw, h: dh, data }
+}
+
+/// `hi[x]` / `lo[x]`: max / min of `plane` over rows `r − 1..=r + 1`, columns `x − 1..=x + 1`, for
+/// `x in 1..w − 1` (`1 ≤ r < h − 1`); `col` is scratch of `2w` values.
+pub(crate) fn block_extremes(plane: &Plane, r: usize, col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
+    block_extremes_rows([plane.row(r - 1), plane.row(r), plane.row(r + 1)], col, hi, lo);
+}
+
+crate::simd::multiversion! {
+    pub(crate) fn block_extremes_rows(rows: [&[f32]; 3], col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
+        let [a, b, c] = rows;
+        let w = a.len();
+        let (col_hi, col_lo) = col.split_at_mut(w);
+        for x in 0..w {
+            col_hi[x] = max(max(a[x], b[x]), c[x]);
+            col_lo[x] = min(min(a[x], b[x]), c[x]);
+        }
+        for x in 1..w - 1 {
+            hi[x] = max(max(col_hi[x - 1], col_hi[x]), col_hi[x + 1]);
+            lo[x] = min(min(col_lo[x - 1], col_lo[x]), col_lo[x + 1]);
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// `pass[x]`: `v[x]` is the max or the min of its 3×3×3 block (`hi`, `lo`: the 3×3 block extremes
+    /// of the layers below, at and above), for `x in from..to`. A voxel `≥` (`≤`) all 26 neighbours
+    /// passes, so this screens the exact extremum tests without changing their result.
+    pub(crate) fn screen_row(v: &[f32], hi: [&[f32]; 3], lo: [&[f32]; 3], from: usize, to: usize, pass: &mut [bool]) {
+        let ([h0, h1, h2], [l0, l1, l2]) = (hi, lo);
+        for x in from..to {
+            let (bh, bl) = (max(max(h0[x], h1[x]), h2[x]), min(min(l0[x], l1[x]), l2[x]));
+            pass[x] = (v[x] >= bh) | (v[x] <= bl);
+        }
+    }
 }

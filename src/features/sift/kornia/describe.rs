@@ -69,7 +69,8 @@ impl Describer {
             let o = (ANG as f32 * ori) / two_pi;
             let f = o.floor();
             let frac = o - f;
-            let b0 = f.rem_euclid(ANG as f32) as usize % ANG;
+            // f is an integer (or NaN, which `as` maps to 0 either way): integer modulo.
+            let b0 = (f as i64).rem_euclid(ANG as i64) as usize;
             votes[k][b0] = (1.0 - frac) * mag;
             votes[k][(b0 + 1) % ANG] = frac * mag;
         }

@@ -37,6 +37,7 @@
 //! and cut to `max_keypoints`.
 
 use crate::features::sift::kornia::pyramid::{Octave, Plane};
+use crate::features::sift::pyramid::{block_extremes, screen_row};
 use crate::parallel::for_each_unit;
 
 /// A refined scale-space candidate in octave coordinates.
@@ -70,50 +71,54 @@ pub fn nms3d_minmax(vol: &[Plane]) -> Vec<u8> {
     if d < 3 || h < 3 || w < 3 {
         return mask;
     }
-    // Work units: one (level, row) each; each writes its own row of the mask.
-    let rows: Vec<(usize, usize)> = (1..d - 1).flat_map(|s| (1..h - 1).map(move |y| (s, y))).collect();
+    // Work units: bands of 16 interior rows, all levels; each writes its own rows of the mask.
+    const ROWS: usize = 16;
+    let bands = (h - 2).div_ceil(ROWS);
     let mp = crate::parallel::SharedMut(mask.as_mut_ptr());
-    for_each_unit(rows.len(), |u| {
-        let (s, y) = rows[u];
-        // SAFETY: unit u writes row (s, y) of the mask only.
-        let out = unsafe { std::slice::from_raw_parts_mut(mp.at((s * h + y) * w), w) };
-        let c = vol[s].row(y);
-        // Screen with the 3×3×3 max / min including the centre (branch-free, vectorisable): only a
-        // voxel equal to its block's max (min) can be a strict maximum (minimum); those few get the
-        // exact 26-neighbour test below, so the mask is unchanged.
-        let (mut hi, mut lo) = (vec![f32::NEG_INFINITY; w], vec![f32::INFINITY; w]);
-        for plane in &vol[s - 1..=s + 1] {
-            let (a, b, cc) = (plane.row(y - 1), plane.row(y), plane.row(y + 1));
-            for x in 0..w {
-                hi[x] = hi[x].max(a[x].max(b[x]).max(cc[x]));
-                lo[x] = lo[x].min(a[x].min(b[x]).min(cc[x]));
+    for_each_unit(bands, |b| {
+        let (mut hi, mut lo) = (vec![vec![0f32; w]; d], vec![vec![0f32; w]; d]);
+        let (mut col, mut pass) = (vec![0f32; 2 * w], vec![false; w]);
+        for y in 1 + b * ROWS..(1 + (b + 1) * ROWS).min(h - 1) {
+            for (p, plane) in vol.iter().enumerate() {
+                block_extremes(plane, y, &mut col, &mut hi[p], &mut lo[p]);
             }
-        }
-        'x: for x in 1..w - 1 {
-            let v = c[x];
-            if v < hi[x - 1].max(hi[x]).max(hi[x + 1]) && v > lo[x - 1].min(lo[x]).min(lo[x + 1]) {
-                continue;
-            }
-            let mut is_max = true;
-            let mut is_min = true;
-            for ds in 0..3 {
-                let plane = &vol[s + ds - 1];
-                for dy in 0..3 {
-                    let r = plane.row(y + dy - 1);
-                    for dx in 0..3 {
-                        if ds == 1 && dy == 1 && dx == 1 {
-                            continue;
+            for s in 1..d - 1 {
+                // SAFETY: band b writes rows 1 + b·ROWS..1 + (b+1)·ROWS of every level only.
+                let out = unsafe { std::slice::from_raw_parts_mut(mp.at((s * h + y) * w), w) };
+                let c = vol[s].row(y);
+                // Screen with the 3×3×3 max / min including the centre: only a voxel equal to its
+                // block's max (min) can be a strict maximum (minimum); those few get the exact
+                // 26-neighbour test below, so the mask is unchanged.
+                let his = [&hi[s - 1][..], &hi[s][..], &hi[s + 1][..]];
+                let los = [&lo[s - 1][..], &lo[s][..], &lo[s + 1][..]];
+                screen_row(c, his, los, 1, w - 1, &mut pass);
+                'x: for x in 1..w - 1 {
+                    if !pass[x] {
+                        continue;
+                    }
+                    let v = c[x];
+                    let mut is_max = true;
+                    let mut is_min = true;
+                    for ds in 0..3 {
+                        let plane = &vol[s + ds - 1];
+                        for dy in 0..3 {
+                            let r = plane.row(y + dy - 1);
+                            for dx in 0..3 {
+                                if ds == 1 && dy == 1 && dx == 1 {
+                                    continue;
+                                }
+                                let n = r[x + dx - 1];
+                                is_max &= v > n;
+                                is_min &= v < n;
+                            }
+                            if !is_max && !is_min {
+                                continue 'x;
+                            }
                         }
-                        let n = r[x + dx - 1];
-                        is_max &= v > n;
-                        is_min &= v < n;
                     }
-                    if !is_max && !is_min {
-                        continue 'x;
-                    }
+                    out[x] = (is_max as u8) | ((is_min as u8) << 1);
                 }
             }
-            out[x] = (is_max as u8) | ((is_min as u8) << 1);
         }
     });
     mask

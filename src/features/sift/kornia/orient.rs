@@ -113,7 +113,8 @@ impl Orienter {
             let o = (BINS as f32 * (ori + pi)) / two_pi;
             let b0 = o.floor();
             let frac = o - b0;
-            bin0[k] = (b0.rem_euclid(BINS as f32)) as usize % BINS;
+            // b0 is an integer (or NaN, which `as` maps to 0 either way): integer modulo.
+            bin0[k] = (b0 as i64).rem_euclid(BINS as i64) as usize;
             w0[k] = (1.0 - frac) * mag;
             w1[k] = frac * mag;
         }

@@ -154,13 +154,22 @@ impl<'a> PatchSampler<'a> {
             (2.0f32 * n[0][2] * wf as f32 + 1.0) / self.w as f32 - 1.0,
             (2.0f32 * n[1][2] * hf as f32 + 1.0) / self.h as f32 - 1.0,
         ];
-        let direct = self.n_levels == 1;
-        let (c, xoff) = self.consts[level];
-        let plane = &self.pyr.levels[level];
+        fill_patch(self, &n, k, t, level, out);
+    }
+}
+
+crate::simd::multiversion! {
+    /// The sampling loop of [`PatchSampler::extract`] (`n`: the normalised LAF, `k`, `t`: the grid's
+    /// scale and offset), compiled for the CPU's widest vector unit (`floor` is one instruction).
+    fn fill_patch(sp: &PatchSampler<'_>, n: &[[f32; 3]; 2], k: [f32; 2], t: [f32; 2], level: usize, out: &mut [f32]) {
+        let ps = sp.ps;
+        let direct = sp.n_levels == 1;
+        let (c, xoff) = sp.consts[level];
+        let plane = &sp.pyr.levels[level];
         for i in 0..ps {
-            let uy = self.base[i];
+            let uy = sp.base[i];
             for j in 0..ps {
-                let ux = self.base[j];
+                let ux = sp.base[j];
                 let gx = n[0][0] * ux + n[0][1] * uy;
                 let gy = n[1][0] * ux + n[1][1] * uy;
                 let gx = gx * k[0] + t[0];
@@ -170,7 +179,7 @@ impl<'a> PatchSampler<'a> {
                 } else {
                     let gx = gx.max(c[0]).min(c[2]) * c[4] + c[6];
                     let gy = gy.max(c[1]).min(c[3]) * c[5] + c[7];
-                    sample(plane, gx, gy, self.atlas_w, self.atlas_h, xoff + 1, 1)
+                    sample(plane, gx, gy, sp.atlas_w, sp.atlas_h, xoff + 1, 1)
                 };
             }
         }
@@ -179,7 +188,7 @@ impl<'a> PatchSampler<'a> {
 
 /// `grid_sample(bilinear, border, align_corners=False)` at normalised `(gx, gy)` of a canvas of
 /// `cw × ch` pixels in which `plane` sits at `(ox, oy)` and is replicated beyond its border.
-#[inline]
+#[inline(always)]
 fn sample(plane: &Plane, gx: f32, gy: f32, cw: usize, ch: usize, ox: usize, oy: usize) -> f32 {
     let ix = ((gx + 1.0) * (cw as f32 / 2.0) - 0.5).max(0.0).min((cw - 1) as f32);
     let iy = ((gy + 1.0) * (ch as f32 / 2.0) - 0.5).max(0.0).min((ch - 1) as f32);
