@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""Extraction time of `openglue extract --features sift-opencv` vs cv2 on a 960x720 photograph.
+"""Extraction time of `openglue extract --features sift-opencv|sift-kornia` vs cv2 on a 960x720 photograph.
 
 The photo is scikit-image's `coffee` resized to 960x720 (INTER_AREA) and converted to grey by cv2.
 cv2 runs OpenGlue's OPENCV_SIFT: SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000)
 .detectAndCompute, then (timed separately) OpenGlue's KDTree NMS (diameter 9), top-2048 and
 RootSIFT. The Rust time is the whole `openglue extract` process (PNG decoding, extraction, writing
-the features file). Median of 7 runs after a warm-up, for 1 and 2 threads (cv2.setNumThreads /
-RAYON_NUM_THREADS).
+the features file). Median of 7 interleaved runs after a warm-up, for 1 and 2 threads
+(cv2.setNumThreads / RAYON_NUM_THREADS); the ratios are to cv2's detectAndCompute + OpenGlue's post-processing.
 
 Usage: cargo build --release && /tmp/refenv/bin/python scripts/bench_sift.py
 """
@@ -46,6 +46,19 @@ def median(f, n=7):
     return sorted(ts)[n // 2]
 
 
+def median_interleaved(fs, n=7):
+    """Median wall time of each function, the functions run in turn n times after a warm-up."""
+    for f in fs:
+        f()
+    ts = [[] for _ in fs]
+    for _ in range(n):
+        for f, t in zip(fs, ts):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+    return [sorted(t)[n // 2] for t in ts]
+
+
 def main():
     tmp = Path(tempfile.mkdtemp())
     img = cv2.cvtColor(cv2.resize(skimage.data.coffee(), (960, 720), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
@@ -66,13 +79,19 @@ def main():
     t_post = median(post, 3)
     for threads in (1, 2):
         cv2.setNumThreads(threads)
-        t_cv = median(lambda: sift.detectAndCompute(img, None))
         env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
-        cmd = [str(BIN), "extract", str(png), "--features", "sift-opencv", "-o", str(tmp / "f.safetensors")]
-        t_rs = median(lambda: subprocess.run(cmd, env=env, check=True))
-        print(f"{threads} thread(s): cv2 detectAndCompute {t_cv:.3f} s (+ OpenGlue NMS/top-k/RootSIFT in Python "
-              f"{t_post:.3f} s = {t_cv + t_post:.3f} s); openglue extract (whole process) {t_rs:.3f} s")
 
+        def rust(flavour):
+            cmd = [str(BIN), "extract", str(png), "--features", flavour, "-o", str(tmp / "f.safetensors")]
+            return lambda: subprocess.run(cmd, env=env, check=True)
+
+        # Interleaved so that load changes on a shared machine hit all three alike.
+        t_cv, t_rs, t_rk = median_interleaved(
+            [lambda: sift.detectAndCompute(img, None), rust("sift-opencv"), rust("sift-kornia")])
+        cv_total = t_cv + t_post
+        print(f"{threads} thread(s): cv2 detectAndCompute {t_cv:.3f} s (+ OpenGlue NMS/top-k/RootSIFT in Python "
+              f"{t_post:.3f} s = {cv_total:.3f} s); openglue extract (whole process): sift-opencv {t_rs:.3f} s "
+              f"({t_rs / cv_total:.2f}x cv2), sift-kornia {t_rk:.3f} s ({t_rk / cv_total:.2f}x cv2)")
 
 if __name__ == "__main__":
     main()
