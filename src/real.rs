@@ -273,7 +273,7 @@ fn reduce_lanes<T: Real>(acc: &[T; LANES]) -> T {
     while w > 1 {
         w /= 2;
         for i in 0..w {
-            s[i] = s[i] + s[i + w];
+            s[i] += s[i + w];
         }
     }
     s[0]
@@ -329,7 +329,7 @@ fn exp_f32_impl<const FUSED: bool>(x: f32) -> f32 {
     p = madd::<FUSED>(p, r, 8.333_452e-3);
     p = madd::<FUSED>(p, r, 4.166_579_6e-2);
     p = madd::<FUSED>(p, r, 1.666_666_5e-1);
-    p = madd::<FUSED>(p, r, 5.000_000_1e-1);
+    p = madd::<FUSED>(p, r, 0.5);
     let y = madd::<FUSED>(p * r, r, r) + 1.0;
     // 2^n as two factors, so that n = 128 (x close to the overflow threshold) stays finite.
     let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;

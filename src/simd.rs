@@ -115,39 +115,3 @@ pub(crate) fn min(a: f32, b: f32) -> f32 {
         b
     }
 }
-
-/// `e^x` for `x in [−87, 88]` in f32 (Cody–Waite range reduction, Cephes' degree-6 polynomial,
-/// within 2 ulp of the exact value), written with plain operations so that it vectorises.
-/// OpenCV's own SIFT uses a SIMD polynomial exponential (`v_exp`) for its sample weights too.
-#[inline(always)]
-pub(crate) fn exp_f32(x: f32) -> f32 {
-    let x = max(min(x, 88.376_26), -87.336_55);
-    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let z = r * r;
-    let p = (((((1.987_569_2e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
-        * r
-        + 0.5)
-        * z
-        + r
-        + 1.0;
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::exp_f32;
-
-    #[test]
-    fn exp_f32_is_within_two_ulp_of_f64_exp() {
-        let mut worst = 0u32;
-        for k in 0..=200_000 {
-            let x = -87.0 + 175.0 * k as f32 / 200_000.0;
-            let want = (x as f64).exp() as f32;
-            let got = exp_f32(x);
-            worst = worst.max((got.to_bits() as i64 - want.to_bits() as i64).unsigned_abs() as u32);
-        }
-        assert!(worst <= 2, "worst ulp distance {worst}");
-        assert_eq!(exp_f32(0.0), 1.0);
-    }
-}

@@ -102,7 +102,7 @@ proptest! {
     /// point at most once, only about points it would keep.
     #[test]
     fn filtered_equals_nms_of_the_subset((pts, resp, r) in cloud(), mask_seed in any::<u64>(), limit in 0usize..40) {
-        let exists = |i: usize| (mask_seed.rotate_left(i as u32 % 64) ^ (i as u64 * 0x9E37_79B9)) % 3 != 0;
+        let exists = |i: usize| !(mask_seed.rotate_left(i as u32 % 64) ^ (i as u64 * 0x9E37_79B9)).is_multiple_of(3);
         let subset: Vec<usize> = (0..pts.len()).filter(|&i| exists(i)).collect();
         let sp: Vec<[f32; 2]> = subset.iter().map(|&i| pts[i]).collect();
         let sr: Vec<f32> = subset.iter().map(|&i| resp[i]).collect();

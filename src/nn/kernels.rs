@@ -64,13 +64,13 @@ pub fn softmax_attention_f32(
         }
         assert!(q.len() == d * n && k.len() == d * m && v.len() == d * m && out.len() == d * n);
         let shape = x86::Shape { n, m, dh, heads, query_tile };
-        if std::arch::is_x86_feature_detected!("avx512f") && dh % x86::CB_512 == 0 {
+        if std::arch::is_x86_feature_detected!("avx512f") && dh.is_multiple_of(x86::CB_512) {
             x86::attention(x86::Isa::Avx512, shape, q, k, v, out);
             return true;
         }
         if std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma")
-            && dh % x86::CB_256 == 0
+            && dh.is_multiple_of(x86::CB_256)
         {
             x86::attention(x86::Isa::Avx2, shape, q, k, v, out);
             return true;

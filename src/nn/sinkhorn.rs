@@ -43,8 +43,8 @@ pub fn log_optimal_transport<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, ite
     let norm = -T::of((m + n) as f64).ln();
     let mut log_a = vec![norm; rows];
     let mut log_b = vec![norm; cols];
-    log_a[m] = log_a[m] + T::of((n as f64).ln());
-    log_b[n] = log_b[n] + T::of((m as f64).ln());
+    log_a[m] += T::of((n as f64).ln());
+    log_b[n] += T::of((m as f64).ln());
 
     let mut u = vec![T::zero(); rows];
     let mut v = vec![T::zero(); cols];

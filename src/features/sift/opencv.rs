@@ -431,7 +431,7 @@ crate::simd::multiversion! {
                 let dx = mid[l + 2] - mid[l];
                 let dy = up[l] - dn[l];
                 let j = jb + LANE_INDEX[l];
-                let wgt = crate::simd::exp_f32((i2 + j * j) * expf_scale);
+                let wgt = crate::real::exp_f32((i2 + j * j) * expf_scale);
                 ori[l] = fast_atan2_deg(dy, dx);
                 wmag[l] = wgt * (dx * dx + dy * dy).sqrt();
             }
@@ -777,7 +777,7 @@ crate::simd::multiversion! {
                 ok[l] = (rb > -1.0) & (rb < d) & (cb > -1.0) & (cb < d);
                 let dx = mid[l + 2] - mid[l];
                 let dy = up[l] - dn[l];
-                let wgt = crate::simd::exp_f32((c_rot * c_rot + r_rot * r_rot) * k.exp_scale);
+                let wgt = crate::real::exp_f32((c_rot * c_rot + r_rot * r_rot) * k.exp_scale);
                 let o = fast_atan2_deg(dy, dx);
                 rbin[l] = rb;
                 cbin[l] = cb;

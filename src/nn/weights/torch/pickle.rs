@@ -1186,7 +1186,7 @@ fn describe_int(o: &Object) -> String {
 }
 
 fn pairs(items: Vec<ObjId>) -> R<Vec<(ObjId, ObjId)>> {
-    if items.len() % 2 != 0 {
+    if !items.len().is_multiple_of(2) {
         return Err(format!("odd number of items ({}) for key/value pairs", items.len()));
     }
     Ok(items.chunks_exact(2).map(|c| (c[0], c[1])).collect())
