@@ -233,9 +233,13 @@ fn five_point_recovery_rate() {
     for seed in 0..20_000u64 {
         let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
         let e_true = pose::essential_from_rt(&r, &t);
-        let best = |sols: Vec<Mat3>| sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
-        fast_missed += usize::from(!(best(solvers::essential_5pt(&a, &b).unwrap()) < 1e-7));
-        ref_missed += usize::from(!(best(solvers::essential_5pt_reference(&a, &b).unwrap()) < 1e-7));
+        // NaN-safe "no solution within 1e-7".
+        let missed = |sols: Vec<Mat3>| {
+            let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+            usize::from(best.is_nan() || best >= 1e-7)
+        };
+        fast_missed += missed(solvers::essential_5pt(&a, &b).unwrap());
+        ref_missed += missed(solvers::essential_5pt_reference(&a, &b).unwrap());
     }
     println!("missed: fast {fast_missed}, reference {ref_missed} of 20000");
     assert!(fast_missed <= 2 && fast_missed <= ref_missed, "fast {fast_missed}, reference {ref_missed}");
@@ -257,4 +261,107 @@ fn degenerate_inputs_give_errors_or_no_model() {
     assert!(solvers::fundamental_8pt(&q, &p, None).is_err());
     assert!(solvers::essential_5pt(&q[..4], &p[..4]).is_err());
     assert!(solvers::fundamental_7pt(&q, &p).is_err());
+}
+
+/// Ascending coefficients of `∏ (z − rᵢ) · ∏ (z² − 2 aⱼ z + aⱼ² + bⱼ²)` (real roots `rᵢ`, complex
+/// pairs `aⱼ ± i bⱼ`), scaled by `s`.
+fn poly_from_roots(real: &[f64], complex: &[(f64, f64)], s: f64) -> Vec<f64> {
+    let mut c = vec![s];
+    let mul = |c: &Vec<f64>, f: &[f64]| {
+        let mut o = vec![0.0; c.len() + f.len() - 1];
+        for (i, a) in c.iter().enumerate() {
+            for (j, b) in f.iter().enumerate() {
+                o[i + j] += a * b;
+            }
+        }
+        o
+    };
+    for &r in real {
+        c = mul(&c, &[-r, 1.0]);
+    }
+    for &(a, b) in complex {
+        c = mul(&c, &[a * a + b * b, -2.0 * a, 1.0]);
+    }
+    c
+}
+
+/// The Sturm root finder finds every real root of degree-2..10 polynomials with well-separated
+/// roots (moduli 1e-3..1e3, complex pairs mixed in) to 1e-6 relative (the conditioning of the
+/// rounded coefficients), none spurious, and the same roots as the derivative-bracketing finder to
+/// 1e-9 relative.
+#[test]
+fn sturm_roots_match_known_roots() {
+    use openglue::geometry::poly;
+    let mut rng = SplitMix64(77);
+    for case in 0..5000 {
+        let deg = 2 + case % 9;
+        let n_complex = rng.range(0.0, (deg / 2) as f64 + 0.999) as usize;
+        let n_real = deg - 2 * n_complex;
+        let mag = |rng: &mut SplitMix64| {
+            let m = 10f64.powf(rng.range(-3.0, 3.0));
+            if rng.range(0.0, 1.0) < 0.5 {
+                -m
+            } else {
+                m
+            }
+        };
+        let mut real: Vec<f64> = Vec::new();
+        while real.len() < n_real {
+            let r = mag(&mut rng);
+            if real.iter().all(|q| (q - r).abs() > 1e-2 * q.abs().max(r.abs())) {
+                real.push(r);
+            }
+        }
+        let complex: Vec<(f64, f64)> =
+            (0..n_complex).map(|_| (mag(&mut rng), rng.range(0.1, 1.0) * 10f64.powf(rng.range(-2.0, 2.0)))).collect();
+        let c = poly_from_roots(&real, &complex, 10f64.powf(rng.range(-5.0, 5.0)));
+        let mut out = [0.0; 2 * poly::MAX_DEGREE];
+        let n = poly::real_roots_sturm(&c, &mut out);
+        let mut old = [0.0; 2 * poly::MAX_DEGREE];
+        let n_old = poly::real_roots(&c, &mut old);
+        let found = &out[..n];
+        assert!(found.windows(2).all(|w| w[0] <= w[1]), "case {case}: not increasing {found:?}");
+        for r in &real {
+            assert!(
+                found.iter().any(|f| (f - r).abs() <= 1e-6 * r.abs()),
+                "case {case}: root {r} missed, found {found:?} (real {real:?}, complex {complex:?})"
+            );
+        }
+        assert_eq!(n, n_real, "case {case}: {found:?} vs {real:?}");
+        assert_eq!(n, n_old, "case {case}: sturm {found:?}, bracketing {:?}", &old[..n_old]);
+        for o in &old[..n_old] {
+            assert!(found.iter().any(|f| (f - o).abs() <= 1e-9 * o.abs()), "case {case}: {o} vs {found:?}");
+        }
+    }
+    // Degenerate inputs: zero, constant, linear, a zero root, a double root.
+    let mut out = [0.0; 2 * poly::MAX_DEGREE];
+    assert_eq!(poly::real_roots_sturm(&[0.0; 11], &mut out), 0);
+    assert_eq!(poly::real_roots_sturm(&[3.0], &mut out), 0);
+    assert_eq!(poly::real_roots_sturm(&[2.0, -4.0], &mut out), 1);
+    assert!((out[0] - 0.5).abs() < 1e-15);
+    assert_eq!(poly::real_roots_sturm(&[0.0, -1.0, 0.0, 1.0], &mut out), 3); // z³ − z
+    let mut r = out[..3].to_vec();
+    r.sort_by(f64::total_cmp);
+    assert!((r[0] + 1.0).abs() < 1e-14 && r[1].abs() < 1e-14 && (r[2] - 1.0).abs() < 1e-14, "{r:?}");
+    let n = poly::real_roots_sturm(&poly_from_roots(&[2.0, 2.0, -1.0], &[], 1.0), &mut out);
+    assert!(out[..n].iter().any(|v| (v + 1.0).abs() < 1e-12), "{:?}", &out[..n]);
+}
+
+/// The RANSAC variant of the 5-point solver (Sturm roots, no near-double candidates, no
+/// action-matrix fallback) misses the true E on at most 0.1% of 20 000 seeded exact samples.
+#[test]
+fn five_point_without_fallback_recovery_rate() {
+    use openglue::geometry::fivept;
+    let mut missed = 0;
+    for seed in 0..20_000u64 {
+        let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
+        let e_true = pose::essential_from_rt(&r, &t);
+        let (a, b): ([Point; 5], [Point; 5]) = (std::array::from_fn(|i| a[i]), std::array::from_fn(|i| b[i]));
+        let mut out = [[[0.0; 3]; 3]; 10];
+        let n = fivept::essential_5pt_minimal(&a, &b, false, &mut out);
+        let best = out[..n].iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        missed += usize::from(best.is_nan() || best >= 1e-7);
+    }
+    println!("missed without fallback: {missed} of 20000");
+    assert!(missed <= 20, "missed {missed}");
 }

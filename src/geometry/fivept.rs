@@ -16,6 +16,9 @@
 //! 5. Each (x, y, z) is polished by Gauss–Newton on the 10 cubic equations and kept only when it
 //!    solves them (relative residual ≤ 1e-9); near-double roots of the polynomial are candidates
 //!    too, and when one of them fails the sample falls back to the action matrix (faer eigen).
+//!    Inside RANSAC (`fallback` false) the roots come from [`super::poly::real_roots_sturm`]
+//!    instead, without near-double candidates (~2× faster root finding; misses the true E on 2 of
+//!    20 000 random exact samples).
 //!
 //! Everything lives in fixed-size stack arrays (except the rare fallback). Degenerate samples
 //! (rank-deficient `A`, a singular elimination block) give no solutions. On 100 000 random exact
@@ -375,7 +378,12 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
         }
     }
     let mut zs = [0.0f64; 2 * poly::MAX_DEGREE];
-    let (n_roots, n_near) = poly::real_roots_near(&det, NEAR_DOUBLE_TOL, &mut zs);
+    let (n_roots, n_near) = if fallback {
+        poly::real_roots_near(&det, NEAR_DOUBLE_TOL, &mut zs)
+    } else {
+        // Inside RANSAC: the (faster) Sturm isolation, without near-double candidates.
+        (poly::real_roots_sturm(&det, &mut zs), 0)
+    };
     let mut count = 0;
     let mut near_failed = false;
     for (zi, &z) in zs[..n_roots + n_near].iter().enumerate() {

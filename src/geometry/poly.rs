@@ -1,4 +1,6 @@
-//! Real roots of univariate polynomials of degree ≤ [`MAX_DEGREE`], allocation-free.
+//! Real roots of univariate polynomials of degree ≤ [`MAX_DEGREE`], allocation-free: by derivative
+//! bracketing ([`real_roots`], [`real_roots_near`]) or by a Sturm sequence ([`real_roots_sturm`],
+//! faster, used inside RANSAC).
 //!
 //! Coefficients are in ascending order, `p(z) = c[0] + c[1] z + … + c[d] z^d`.
 //!
@@ -61,6 +63,65 @@ fn bracketed_root(c: &[f64], mut lo: f64, mut hi: f64, flo: f64, tol: f64) -> f6
         let next = if newton_ok { nx } else { 0.5 * (lo + hi) };
         dx = (next - x).abs();
         if dx <= tol || (hi - lo).abs() <= tol {
+            return next;
+        }
+        x = next;
+    }
+    x
+}
+
+/// `(p(z), p'(z), p''(z))` by Horner's rule.
+#[inline]
+fn eval_d2(c: &[f64], z: f64) -> (f64, f64, f64) {
+    let (mut v, mut d, mut dd) = (0.0, 0.0, 0.0);
+    for a in c.iter().rev() {
+        dd = dd * z + d;
+        d = d * z + v;
+        v = v * z + a;
+    }
+    (v, d, 2.0 * dd)
+}
+
+/// The root of `c` (degree `d = c.len() − 1`) in the isolating interval `[lo, hi]` (`p(lo) = flo`,
+/// `p(hi)` of the opposite sign): Laguerre's method (cubically convergent near a simple root, with
+/// a large basin), Newton's step where Laguerre's square root is of a negative number or leaves the
+/// shrinking bracket, bisection where Newton's does too. Stops at a step below 1e-15 relative or
+/// when `|p(x)|` is within Horner's rounding error bound `4 d ε Σ|c_i||x|^i` (an ill-conditioned
+/// root cannot be located better; iterating on would chase rounding noise).
+fn bracketed_root_laguerre(c: &[f64], mut lo: f64, mut hi: f64, flo: f64) -> f64 {
+    if flo > 0.0 {
+        std::mem::swap(&mut lo, &mut hi);
+    }
+    let n = (c.len() - 1) as f64;
+    let mut x = 0.5 * (lo + hi);
+    for _ in 0..100 {
+        let (f, d1, d2) = eval_d2(c, x);
+        // |p(x)| at the level of Horner's rounding error: x is as good as the coefficients allow.
+        let ax = x.abs();
+        let scale = c.iter().rev().fold(0.0, |v, a| v * ax + a.abs());
+        if f.abs() <= 4.0 * n * f64::EPSILON * scale {
+            return x;
+        }
+        if f < 0.0 {
+            lo = x;
+        } else {
+            hi = x;
+        }
+        let disc = (n - 1.0) * ((n - 1.0) * d1 * d1 - n * f * d2);
+        let step = if disc >= 0.0 {
+            let sq = disc.sqrt();
+            let den = if d1 >= 0.0 { d1 + sq } else { d1 - sq };
+            n * f / den
+        } else {
+            f / d1
+        };
+        let mut nx = x - step;
+        if !(nx.is_finite() && (nx - lo) * (nx - hi) < 0.0) {
+            nx = x - f / d1;
+        }
+        let next = if nx.is_finite() && (nx - lo) * (nx - hi) < 0.0 { nx } else { 0.5 * (lo + hi) };
+        let t = 1e-15 * next.abs();
+        if (next - x).abs() <= t || (hi - lo).abs() <= t {
             return next;
         }
         x = next;
@@ -207,6 +268,195 @@ pub fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]
 /// Real roots of `p` (see [`real_roots_near`]), without near-double candidates.
 pub fn real_roots(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
     real_roots_near(c, 0.0, out).0
+}
+
+// ---- Sturm sequences ---------------------------------------------------------------------------
+
+/// The Sturm sequence `s₀ = p`, `s₁ = p'`, `s_{k+1} = −rem(s_{k−1}, s_k)` of a polynomial of degree
+/// `d`, each member scaled to a leading coefficient of modulus 1 (positive scaling keeps the sign
+/// variations). Only generic sequences are represented: each remainder has degree exactly one less
+/// than its divisor, so `s_k` has degree `d − k`. Members are evaluated by Horner's rule (the
+/// three-term recurrence would lose the sign of small members to cancellation).
+struct Sturm {
+    d: usize,
+    /// `s[k][..=d−k]`, ascending; `s[0]` is `p` scaled to a unit leading coefficient.
+    s: [[f64; MAX_DEGREE + 1]; MAX_DEGREE + 1],
+}
+
+/// A remainder whose leading coefficient is below this fraction of its largest coefficient (or
+/// of the dividend's) counts as a degree drop: the sequence is not generic.
+const STURM_DEGENERATE: f64 = 1e-12;
+
+impl Sturm {
+    /// The sequence of `c` (ascending, degree `d = c.len() − 1 ≥ 2`, `c[d] ≠ 0`), or `None` when it
+    /// is not generic.
+    fn new(c: &[f64]) -> Option<Sturm> {
+        let d = c.len() - 1;
+        let inv = 1.0 / c[d];
+        let mut s = Sturm { d, s: [[0.0; MAX_DEGREE + 1]; MAX_DEGREE + 1] };
+        for i in 0..=d {
+            s.s[0][i] = c[i] * inv;
+        }
+        for i in 0..d {
+            s.s[1][i] = s.s[0][i + 1] * (i + 1) as f64 / d as f64;
+        }
+        for k in 1..d {
+            let n = d - k; // degree of s_k
+            let (prev, cur) = (&s.s[k - 1], &s.s[k]);
+            let a = prev[n + 1] / cur[n];
+            let b = (prev[n] - a * cur[n - 1]) / cur[n];
+            // r = s_{k−1} − (a x + b) s_k, degree ≤ n − 1.
+            let mut r = [0.0f64; MAX_DEGREE + 1];
+            let (mut rmax, mut pmax) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                let xc = if i > 0 { cur[i - 1] } else { 0.0 };
+                r[i] = prev[i] - a * xc - b * cur[i];
+                rmax = rmax.max(r[i].abs());
+                pmax = pmax.max(prev[i].abs());
+            }
+            let lead = r[n - 1];
+            if !(lead.abs() > STURM_DEGENERATE * rmax.max(pmax)) || !lead.is_finite() {
+                return None;
+            }
+            let scale = -1.0 / lead.abs();
+            for i in 0..n {
+                s.s[k + 1][i] = r[i] * scale;
+            }
+        }
+        Some(s)
+    }
+
+    /// `(number of sign changes of the sequence at x, p(x))`.
+    #[inline]
+    fn variations(&self, x: f64) -> (u32, f64) {
+        let d = self.d;
+        let v0 = eval(&self.s[0][..=d], x);
+        let mut last = v0;
+        let mut count = 0u32;
+        for k in 1..=d {
+            let v = eval(&self.s[k][..=(d - k)], x);
+            if v != 0.0 {
+                count += u32::from(last != 0.0 && (last < 0.0) != (v < 0.0));
+                last = v;
+            }
+        }
+        (count, v0)
+    }
+}
+
+/// A power of two bounding the moduli of the roots of the monic `p` (ascending, degree `d`):
+/// Fujiwara's `2 max(|a_{d−1}|, |a_{d−2}|^{1/2}, …, |a_0 / 2|^{1/d})`, each term rounded up to a
+/// power of two.
+fn root_bound_pow2(p: &[f64], d: usize) -> f64 {
+    let mut e_max = i32::MIN;
+    for i in 1..=d {
+        let mut v = p[d - i].abs();
+        if i == d {
+            v *= 0.5;
+        }
+        if v == 0.0 {
+            continue;
+        }
+        // v < 2^e with e = floor(log2 v) + 1; v^(1/i) < 2^ceil(e / i).
+        let e = v.log2().floor() as i32 + 1;
+        e_max = e_max.max(e.div_euclid(i as i32) + i32::from(e.rem_euclid(i as i32) != 0));
+    }
+    if e_max == i32::MIN {
+        return 1.0;
+    }
+    2f64.powi(e_max + 1)
+}
+
+/// Real roots of `p` (ascending coefficients `c`, `c.len() ≤ MAX_DEGREE + 1`) by a Sturm sequence:
+/// the roots are isolated by bisection on sign-variation counts inside Fujiwara's bound, then found
+/// by safeguarded Laguerre iteration on each isolating interval where `p` changes sign.
+/// A multiple root, or a cluster the bisection cannot separate within 60 halvings, is reported once
+/// (a root of even multiplicity, without a sign change, is not reported). Falls back to
+/// [`real_roots`] when the Sturm sequence is not generic (a remainder drops more than one degree)
+/// or the bound is out of range. Into `out` in increasing order; returns their number.
+pub fn real_roots_sturm(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
+    let n = sturm_unsorted(c, out);
+    // Insertion sort (the fallback's order is arbitrary; Sturm's is already increasing).
+    for i in 1..n {
+        let mut j = i;
+        while j > 0 && out[j - 1] > out[j] {
+            out.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+    n
+}
+
+fn sturm_unsorted(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
+    assert!(c.len() <= MAX_DEGREE + 1, "degree above {MAX_DEGREE}");
+    if !c.iter().all(|v| v.is_finite()) {
+        return 0;
+    }
+    let Some(last) = c.iter().rposition(|v| *v != 0.0) else { return 0 };
+    let first = c.iter().position(|v| *v != 0.0).unwrap_or(0);
+    let d = last - first;
+    if d <= 1 || c[first] == 0.0 {
+        return real_roots(c, out);
+    }
+    let q = &c[first..=last];
+    let Some(st) = Sturm::new(q) else { return real_roots(c, out) };
+    let bound = root_bound_pow2(&st.s[0], d);
+    if !(bound <= 2f64.powi(90)) {
+        return real_roots(c, out);
+    }
+    let mut n = 0usize;
+    if first > 0 {
+        out[n] = 0.0;
+        n += 1;
+    }
+    // Depth-first bisection; an interval is (lo, hi, V(lo), V(hi), p(lo), p(hi), depth).
+    let (vlo, plo) = st.variations(-bound);
+    let (vhi, phi) = st.variations(bound);
+    let mut stack = [(0.0f64, 0.0f64, 0u32, 0u32, 0.0f64, 0.0f64, 0u32); 64];
+    let mut top = 0usize;
+    if vlo > vhi {
+        stack[0] = (-bound, bound, vlo, vhi, plo, phi, 0);
+        top = 1;
+    }
+    let p = &st.s[0][..=d];
+    // Roots are emitted in decreasing order (upper half first is pushed last); reversed at the end.
+    let start = n;
+    while top > 0 {
+        top -= 1;
+        let (lo, hi, vl, vh, fl, fh, depth) = stack[top];
+        let count = vl - vh;
+        if count == 1 {
+            if fl != 0.0 && fh != 0.0 && (fl < 0.0) != (fh < 0.0) {
+                out[n] = bracketed_root_laguerre(p, lo, hi, fl);
+                n += 1;
+            } else if fh == 0.0 {
+                out[n] = hi;
+                n += 1;
+            }
+            continue;
+        }
+        let mid = 0.5 * (lo + hi);
+        if depth >= 60 || mid <= lo || mid >= hi {
+            out[n] = mid;
+            n += 1;
+            continue;
+        }
+        let (vm, fm) = st.variations(mid);
+        // Lower half pushed first, so the upper one is processed first.
+        if vl > vm && top < stack.len() {
+            stack[top] = (lo, mid, vl, vm, fl, fm, depth + 1);
+            top += 1;
+        }
+        if vm > vh && top < stack.len() {
+            stack[top] = (mid, hi, vm, vh, fm, fh, depth + 1);
+            top += 1;
+        }
+        if n >= out.len() {
+            break;
+        }
+    }
+    out[start..n].reverse();
+    n
 }
 
 /// Product of polynomials `a` (degree `da`) and `b` (degree `db`) into `out[..=da+db]`.
