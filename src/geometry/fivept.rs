@@ -17,8 +17,9 @@
 //!    solves them (relative residual ≤ 1e-9); near-double roots of the polynomial are candidates
 //!    too, and when one of them fails the sample falls back to the action matrix (faer eigen).
 //!    Inside RANSAC (`fallback` false) the roots come from [`super::poly::real_roots_sturm`]
-//!    instead, without near-double candidates (~2× faster root finding; misses the true E on 2 of
-//!    20 000 random exact samples).
+//!    instead, without near-double candidates, and a root whose (x, y, z) already solves the
+//!    system to the acceptance tolerance is not polished (together ~1.5× faster; the true E is
+//!    missed to 1e-7 on 12 of 20 000 random exact samples, to 1e-5 on 1).
 //!
 //! Everything lives in fixed-size stack arrays (except the rare fallback). Degenerate samples
 //! (rank-deficient `A`, a singular elimination block) give no solutions. On 100 000 random exact
@@ -204,6 +205,24 @@ fn monomials(p: &[f64; 3]) -> ([f64; 20], [[f64; 20]; 3]) {
         }
     }
     (v, d)
+}
+
+/// Whether `p` solves the 10 cubic constraints to the acceptance tolerance of [`polish`] (the
+/// residual without the Jacobian).
+fn solves(m: &[[f64; 20]; 10], m_norm: f64, p: &[f64; 3]) -> bool {
+    let pw = |v: f64| [1.0, v, v * v, v * v * v];
+    let w = [pw(p[0]), pw(p[1]), pw(p[2])];
+    let mut v = [0.0; 20];
+    for (k, e) in MONO.iter().enumerate() {
+        v[k] = w[0][e[0] as usize] * w[1][e[1] as usize] * w[2][e[2] as usize];
+    }
+    let mut norm = 0.0;
+    for row in m {
+        let f: f64 = row.iter().zip(&v).map(|(a, b)| a * b).sum();
+        norm += f * f;
+    }
+    let vn: f64 = v.iter().map(|x| x * x).sum();
+    norm.sqrt() <= ACCEPT_TOL * m_norm * vn.sqrt()
 }
 
 /// Up to 4 Gauss–Newton steps on the 10 cubic constraints `M · monomials(x, y, z) = 0` from the
@@ -404,7 +423,10 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
         if !(best[2].abs() > 1e-14 * nb) {
             continue;
         }
-        let ([x, y, z], ok) = polish(&original, m_norm, [best[0] / best[2], best[1] / best[2], z]);
+        let p0 = [best[0] / best[2], best[1] / best[2], z];
+        // Inside RANSAC a root that already solves the system is used as it is.
+        let ([x, y, z], ok) =
+            if !fallback && solves(&original, m_norm, &p0) { (p0, true) } else { polish(&original, m_norm, p0) };
         if !ok || count == out.len() {
             if zi >= n_roots {
                 near_failed = true;
