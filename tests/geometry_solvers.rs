@@ -131,6 +131,37 @@ proptest! {
         prop_assert!(dist_projective(&hs[0], &linalg::mul(&linalg::mul(&sm, &est[0]), &smi)) < 1e-9);
     }
 
+    /// The closed-form 4-point homography reproduces the true H from exact data: the matrix to
+    /// 1e-9 (projective distance), the transfer residual of 20 other points below 1e-9 (relative to
+    /// the image size), and agrees with the SVD-based DLT.
+    #[test]
+    fn homography_4pt_reproduces_true_h(seed in any::<u64>()) {
+        let mut rng = SplitMix64(seed);
+        let mut h = [[0.0; 3]; 3];
+        for (i, row) in h.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
+            }
+        }
+        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let map = |p: &Point| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] };
+        let a: [Point; 4] = std::array::from_fn(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]);
+        let b: [Point; 4] = std::array::from_fn(|i| map(&a[i]));
+        // Skip nearly collinear samples (the DLT's conditioning is then the limit, not the solver's).
+        let area = |p: &Point, q: &Point, r: &Point| ((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])).abs();
+        let min_area = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)].iter().map(|&(i, j, k)| area(&a[i], &a[j], &a[k])).fold(f64::INFINITY, f64::min);
+        prop_assume!(min_area > 2000.0);
+        let est = solvers::homography_4pt(&a, &b).expect("a model");
+        prop_assert!(dist_projective(&est, &h) < 1e-9, "distance {}", dist_projective(&est, &h));
+        for _ in 0..20 {
+            let p = [rng.range(0.0, 640.0), rng.range(0.0, 480.0)];
+            let (q, v) = (map(&p), linalg::mul_vec(&est, &[p[0], p[1], 1.0]));
+            prop_assert!((v[0] / v[2] - q[0]).hypot(v[1] / v[2] - q[1]) < 1e-9 * 640.0);
+        }
+        let dlt = solvers::homography_dlt(&a, &b, None).unwrap();
+        prop_assert!(dist_projective(&est, &dlt[0]) < 1e-9);
+    }
+
     #[test]
     fn essential_linear_and_pose(seed in any::<u64>(), n in 8usize..50) {
         let (r, t, a, b) = scene(seed, n);
@@ -255,6 +286,17 @@ fn degenerate_inputs_give_errors_or_no_model() {
     let c: Vec<Point> = (0..4).map(|i| [i as f64, 2.0 * i as f64 + 1.0]).collect();
     let d: Vec<Point> = vec![[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]];
     assert!(solvers::homography_dlt(&c, &d, None).unwrap().is_empty());
+    let arr = |v: &[Point]| -> [Point; 4] { std::array::from_fn(|i| v[i]) };
+    assert!(solvers::homography_4pt(&arr(&c), &arr(&d)).is_none());
+    assert!(solvers::homography_4pt(&arr(&d), &arr(&c)).is_none());
+    assert!(solvers::homography_4pt(&arr(&p[..4]), &arr(&p[..4])).is_none());
+    // Three of four collinear, in one image only.
+    let e: Vec<Point> = vec![[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 1.0]];
+    assert!(solvers::homography_4pt(&arr(&e), &arr(&d)).is_none());
+    let mut nan = arr(&d);
+    nan[2][1] = f64::NAN;
+    assert!(solvers::homography_4pt(&nan, &arr(&d)).is_none());
+    assert!(solvers::homography_4pt(&arr(&d), &arr(&d)).is_some());
     assert!(solvers::fundamental_8pt(&p[..7], &p[..7], None).is_err());
     let mut q = p.clone();
     q[3] = [f64::NAN, 0.0];

@@ -22,7 +22,8 @@
 //!
 //! # Loop
 //! Each iteration draws a minimal sample (uniform or PROSAC, see [`super::sampler`]), solves it
-//! (5-point E, 7-point F, 4-point H), and scores every solution. When a solution beats the best so
+//! (5-point E, 7-point F, closed-form 4-point H [`solvers::homography_4pt`]), and scores every
+//! solution. When a solution beats the best so
 //! far, it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
 //! (Levenberg–Marquardt on the essential manifold for E minimising the weighted Sampson error,
 //! Sampson-weighted 8-point for F, weighted DLT for H) with the weights `w(r)` of the current model; the polished
@@ -391,7 +392,11 @@ pub fn transfer(h: &Mat3, a: &Point, b: &Point) -> f64 {
     if v[2].abs() < 1e-300 {
         return f64::INFINITY;
     }
-    (v[0] / v[2] - b[0]).hypot(v[1] / v[2] - b[1])
+    let w = 1.0 / v[2];
+    let (dx, dy) = (v[0] * w - b[0], v[1] * w - b[1]);
+    // Not `hypot` (a slow libm call, half of the homography estimator's time); pixel residuals
+    // cannot overflow the squares.
+    (dx * dx + dy * dy).sqrt()
 }
 
 /// Buffers reused across the iterations.
@@ -463,13 +468,16 @@ impl Problem<'_> {
             out.extend(sols[..n].iter().filter(|e| pose::cheiral_pose_all(e, &a, &b).is_some()));
             return;
         }
+        if self.kind == ModelKind::Homography {
+            // Closed form, allocation-free.
+            let a: [Point; 4] = std::array::from_fn(|k| self.c0[idx[k]]);
+            let b: [Point; 4] = std::array::from_fn(|k| self.c1[idx[k]]);
+            out.extend(solvers::homography_4pt(&a, &b));
+            return;
+        }
         let a: Vec<Point> = idx.iter().map(|&i| self.c0[i]).collect();
         let b: Vec<Point> = idx.iter().map(|&i| self.c1[i]).collect();
-        let r = match self.kind {
-            ModelKind::Fundamental => solvers::fundamental_7pt(&a, &b),
-            _ => solvers::homography_dlt(&a, &b, None),
-        };
-        out.extend(r.unwrap_or_default());
+        out.extend(solvers::fundamental_7pt(&a, &b).unwrap_or_default());
     }
 
     /// Local optimisation of an essential matrix `e` (loss `l`, residuals `res`): the (R, t) chosen
