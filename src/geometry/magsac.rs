@@ -346,6 +346,20 @@ impl MagsacLoss {
         self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
     }
 
+    /// [`MagsacLoss::loss_fast`] of the squared residual `r2 = r²` (no square root; NaN counts
+    /// as an outlier).
+    #[inline]
+    pub fn loss_fast_sq(&self, r2: f64) -> f64 {
+        let t2 = self.threshold * self.threshold;
+        if !(r2 <= t2) {
+            return self.outlier_loss;
+        }
+        let u = r2 / t2 * LUT_N as f64;
+        let j = (u as usize).min(LUT_N - 1);
+        let f = u - j as f64;
+        self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
+    }
+
     /// `ρ(r)`, `r ≥ 0` in pixels.
     pub fn loss(&self, r: f64) -> f64 {
         if !(r <= self.threshold) {
@@ -441,6 +455,25 @@ impl Problem<'_> {
     fn bounded_loss(&self, m: &Mat3, bound: f64) -> Option<f64> {
         let pm = self.pixel_model(m);
         let mut l = 0.0;
+        if self.kind != ModelKind::Homography {
+            // The squared Sampson distance, without the square root.
+            let f = &pm;
+            for (a, b) in self.px0.iter().zip(self.px1) {
+                let fa0 = f[0][0] * a[0] + f[0][1] * a[1] + f[0][2];
+                let fa1 = f[1][0] * a[0] + f[1][1] * a[1] + f[1][2];
+                let fa2 = f[2][0] * a[0] + f[2][1] * a[1] + f[2][2];
+                let fb0 = f[0][0] * b[0] + f[1][0] * b[1] + f[2][0];
+                let fb1 = f[0][1] * b[0] + f[1][1] * b[1] + f[2][1];
+                let num = b[0] * fa0 + b[1] * fa1 + fa2;
+                let den = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
+                let r2 = if den > 0.0 { num * num / den } else { f64::INFINITY };
+                l += self.loss.loss_fast_sq(r2);
+                if l >= bound {
+                    return None;
+                }
+            }
+            return Some(l);
+        }
         for i in 0..self.px0.len() {
             let r = match self.kind {
                 ModelKind::Homography => transfer(&pm, &self.px0[i], &self.px1[i]),
