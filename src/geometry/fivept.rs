@@ -353,8 +353,10 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
         }
         m.swap(col, p);
         let inv = 1.0 / m[col][col];
-        for c in col..20 {
-            m[col][c] *= inv;
+        // Full-length rows (fixed trip count, unrolled): the pivot row's entries left of `col` are
+        // exact zeros, so the extra updates change nothing.
+        for v in m[col].iter_mut() {
+            *v *= inv;
         }
         let pivot = m[col];
         for (r, row) in m.iter_mut().enumerate() {
@@ -362,8 +364,8 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
             if r == col || f == 0.0 {
                 continue;
             }
-            for c in col..20 {
-                row[c] -= f * pivot[c];
+            for (v, p) in row.iter_mut().zip(&pivot) {
+                *v -= f * p;
             }
         }
     }
