@@ -1,5 +1,6 @@
 //! Two-view geometry micro-benchmark (`cargo bench --bench geometry`): the 5-point solver
-//! (allocation-free vs the action-matrix reference) on random exact minimal samples, and
+//! (allocation-free with fallback, its RANSAC variant, and the action-matrix reference) on random
+//! exact minimal samples, and
 //! `magsac::estimate` for E, F and H on a synthetic scene (300 matches, 30% outliers, 0.8 px noise).
 //! Prints the median of 5 repetitions per item, in microseconds per call.
 
@@ -8,8 +9,8 @@ use std::time::Instant;
 
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
-use openglue::geometry::pose;
 use openglue::geometry::solvers::{self, Point};
+use openglue::geometry::{fivept, pose};
 use openglue::nn::weights::random::SplitMix64;
 
 fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
@@ -72,8 +73,17 @@ fn main() {
             black_box(solvers::essential_5pt_reference(a, b).unwrap());
         })
     };
+    // The RANSAC variant (Sturm roots, no near-double candidates or fallback).
+    let minimal: Vec<([Point; 5], [Point; 5])> =
+        samples.iter().map(|(a, b)| (std::array::from_fn(|k| a[k]), std::array::from_fn(|k| b[k]))).collect();
+    let ransac = median_us(if solver_only { 50 } else { 5 }, 2000, || {
+        let (a, b) = &minimal[i % minimal.len()];
+        i += 1;
+        let mut out = [[[0.0; 3]; 3]; 10];
+        black_box(fivept::essential_5pt_minimal(a, b, false, &mut out));
+    });
     println!(
-        "5-point solver: allocation-free {fast:.2} µs, action-matrix reference {reference:.2} µs ({:.1}x)",
+        "5-point solver: allocation-free {fast:.2} µs, RANSAC variant {ransac:.2} µs, action-matrix reference {reference:.2} µs ({:.1}x)",
         reference / fast
     );
 
