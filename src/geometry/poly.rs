@@ -70,16 +70,18 @@ fn bracketed_root(c: &[f64], mut lo: f64, mut hi: f64, flo: f64, tol: f64) -> f6
     x
 }
 
-/// `(p(z), p'(z), p''(z))` by Horner's rule.
+/// `(p(z), p'(z), p''(z), Σ|c_i||z|^i)` by Horner's rule (four independent chains in one loop).
 #[inline]
-fn eval_d2(c: &[f64], z: f64) -> (f64, f64, f64) {
-    let (mut v, mut d, mut dd) = (0.0, 0.0, 0.0);
+fn eval_d2(c: &[f64], z: f64) -> (f64, f64, f64, f64) {
+    let (mut v, mut d, mut dd, mut s) = (0.0, 0.0, 0.0, 0.0);
+    let az = z.abs();
     for a in c.iter().rev() {
         dd = dd * z + d;
         d = d * z + v;
         v = v * z + a;
+        s = s * az + a.abs();
     }
-    (v, d, 2.0 * dd)
+    (v, d, 2.0 * dd, s)
 }
 
 /// The root of `c` (degree `d = c.len() − 1`) in the isolating interval `[lo, hi]` (`p(lo) = flo`,
@@ -95,10 +97,8 @@ fn bracketed_root_laguerre(c: &[f64], mut lo: f64, mut hi: f64, flo: f64) -> f64
     let n = (c.len() - 1) as f64;
     let mut x = 0.5 * (lo + hi);
     for _ in 0..100 {
-        let (f, d1, d2) = eval_d2(c, x);
+        let (f, d1, d2, scale) = eval_d2(c, x);
         // |p(x)| at the level of Horner's rounding error: x is as good as the coefficients allow.
-        let ax = x.abs();
-        let scale = c.iter().rev().fold(0.0, |v, a| v * ax + a.abs());
         if f.abs() <= 4.0 * n * f64::EPSILON * scale {
             return x;
         }
