@@ -14,8 +14,9 @@ the process (`estimate_ms`, no parsing or I/O), like the Python timings of cv2/P
 the interpreter's start but include the Python↔C++ conversion); "openglue-rs process" spawns the
 binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
-Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--bin target/release/openglue]
+Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0] [--bin target/release/openglue]
        [--rust-only] [--no-process]
+       (--seed draws other scenes: check settings tuned on seed 0 on another seed)
        (build first: cargo build --release)
 """
 import argparse
