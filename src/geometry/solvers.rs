@@ -67,7 +67,9 @@ pub fn hartley(pts: &[Point], w: Option<&[f64]>) -> Option<Mat3> {
     }
     let cx = pts.iter().enumerate().map(|(i, p)| wt(i) * p[0]).sum::<f64>() / sw;
     let cy = pts.iter().enumerate().map(|(i, p)| wt(i) * p[1]).sum::<f64>() / sw;
-    let md = pts.iter().enumerate().map(|(i, p)| wt(i) * ((p[0] - cx).powi(2) + (p[1] - cy).powi(2)).sqrt()).sum::<f64>() / sw;
+    let md =
+        pts.iter().enumerate().map(|(i, p)| wt(i) * ((p[0] - cx).powi(2) + (p[1] - cy).powi(2)).sqrt()).sum::<f64>()
+            / sw;
     let scale = (cx.abs().max(cy.abs())).max(1.0);
     if !(md > 1e-12 * scale) || !md.is_finite() {
         return None;
