@@ -44,18 +44,31 @@ pub fn det(a: &Mat3) -> f64 {
         + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
 }
 
+/// The cofactor matrix: `cof(A)[i][j]` is the signed minor of `A[i][j]`, so that
+/// `A⁻¹ = cof(A)ᵀ / det A` (the adjugate is `cof(A)ᵀ`).
+pub fn cofactor(a: &Mat3) -> Mat3 {
+    let mut c = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let (i1, i2) = ((i + 1) % 3, (i + 2) % 3);
+            let (j1, j2) = ((j + 1) % 3, (j + 2) % 3);
+            c[i][j] = a[i1][j1] * a[i2][j2] - a[i1][j2] * a[i2][j1];
+        }
+    }
+    c
+}
+
 /// Inverse of a 3×3 matrix; `None` when `|det| ≤ 1e-300` or the result is not finite.
 pub fn inverse(a: &Mat3) -> Option<Mat3> {
     let d = det(a);
     if !d.is_finite() || d.abs() <= 1e-300 {
         return None;
     }
+    let c = cofactor(a);
     let mut r = [[0.0; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
-            let (i1, i2) = ((j + 1) % 3, (j + 2) % 3);
-            let (j1, j2) = ((i + 1) % 3, (i + 2) % 3);
-            r[i][j] = (a[i1][j1] * a[i2][j2] - a[i1][j2] * a[i2][j1]) / d;
+            r[i][j] = c[j][i] / d;
         }
     }
     r.iter().flatten().all(|v| v.is_finite()).then_some(r)

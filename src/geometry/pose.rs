@@ -69,14 +69,7 @@ pub fn decompose_essential_fast(e: &Mat3) -> Option<[(Mat3, [f64; 3]); 4]> {
         return None;
     }
     let t = [t[0] / n, t[1] / n, t[2] / n];
-    let mut cof = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            let (i1, i2) = ((i + 1) % 3, (i + 2) % 3);
-            let (j1, j2) = ((j + 1) % 3, (j + 2) % 3);
-            cof[i][j] = e[i1][j1] * e[i2][j2] - e[i1][j2] * e[i2][j1];
-        }
-    }
+    let cof = linalg::cofactor(e);
     let bn = (en2 / 2.0).sqrt();
     let rot = |sign: f64| {
         let b = [sign * bn * t[0], sign * bn * t[1], sign * bn * t[2]];

@@ -295,14 +295,7 @@ pub fn homography_4pt(x0: &[Point; 4], x1: &[Point; 4]) -> Option<Mat3> {
     let b0 = basis(&t0, x0)?;
     let b1 = basis(&t1, x1)?;
     // adj(B0) = det(B0) B0⁻¹: the scale is irrelevant.
-    let mut adj = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            let (i1, i2) = ((i + 1) % 3, (i + 2) % 3);
-            let (j1, j2) = ((j + 1) % 3, (j + 2) % 3);
-            adj[j][i] = b0[i1][j1] * b0[i2][j2] - b0[i1][j2] * b0[i2][j1];
-        }
-    }
+    let adj = linalg::transpose(&linalg::cofactor(&b0));
     // T1⁻¹ for T1 = [[s, 0, −s cx], [0, s, −s cy], [0, 0, 1]].
     let s1 = t1[0][0];
     let t1i = [[1.0 / s1, 0.0, -t1[0][2] / s1], [0.0, 1.0 / s1, -t1[1][2] / s1], [0.0, 0.0, 1.0]];
