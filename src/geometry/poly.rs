@@ -241,23 +241,18 @@ pub fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]
             buf[i] = if reversed { c[last - i] } else { c[first + i] } / cmax;
         }
         let (nr, nn) = roots_in(&buf[..=d], lo, hi, near_tol, &mut roots, &mut near);
-        for &r in &roots[..nr] {
-            if !reversed {
-                out[n_out] = r;
-                n_out += 1;
-            } else if r.abs() < 1.0 && r != 0.0 {
-                out[n_out] = 1.0 / r;
-                n_out += 1;
-            }
+        // A root of the reversed polynomial is 1/x; |x| > 1 there (the rest came from the direct pass).
+        let original = |r: f64| match reversed {
+            false => Some(r),
+            true => (r.abs() < 1.0 && r != 0.0).then(|| 1.0 / r),
+        };
+        for x in roots[..nr].iter().filter_map(|&r| original(r)) {
+            out[n_out] = x;
+            n_out += 1;
         }
-        for &r in &near[..nn] {
-            if !reversed {
-                near_all[n_near] = r;
-                n_near += 1;
-            } else if r.abs() < 1.0 && r != 0.0 {
-                near_all[n_near] = 1.0 / r;
-                n_near += 1;
-            }
+        for x in near[..nn].iter().filter_map(|&r| original(r)) {
+            near_all[n_near] = x;
+            n_near += 1;
         }
     }
     let extra = n_near.min(2 * MAX_DEGREE - n_out);
