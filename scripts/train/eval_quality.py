@@ -107,6 +107,8 @@ def main():
                     help="heldout: the quality measurement; train: a validation set from the training photos "
                          "(new pairs: other seed and size than training) for choosing the match threshold")
     ap.add_argument("--seed", type=int, default=EVAL_SEED)
+    ap.add_argument("--photo-set", choices=("base", "extended"), default="extended",
+                    help="with --photos train: which training photo set (photos.py)")
     ap.add_argument("--no-stereo", action="store_true")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
@@ -115,7 +117,7 @@ def main():
 
     rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
     names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")] if args.photos == "heldout" \
-        else photos.training_names()
+        else photos.training_names(args.photo_set)
     for pi, name in enumerate(names):
         photo = photos.load_rgb(name)
         for i in range(args.pairs_per_photo):

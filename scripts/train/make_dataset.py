@@ -2,7 +2,11 @@
 extracted by this project's own Rust binary (``openglue extract --features sift-opencv``), so training sees
 exactly the features inference sees.
 
-    python scripts/train/make_dataset.py --binary target/release/openglue --out /work/cache/train --pairs 4000
+    python scripts/train/make_dataset.py --binary target/release/openglue --out /work/cache/train --pairs 4000 \
+        --photos base
+    python scripts/train/make_dataset.py --binary target/release/openglue --out /work/cache/train --pairs 7000
+
+(the second adds shards 40-69 drawn from the extended photo set; together they are the shipped model's data).
 
 Writes ``shard_XXXXX.npz`` files of ``--shard-size`` pairs each (atomically: temp file, then rename), skips
 shards that already exist, so an interrupted run resumes where it stopped. Each shard holds, per side s in {0,1}:
@@ -45,10 +49,12 @@ def main():
     ap.add_argument("--width", type=int, default=512)
     ap.add_argument("--height", type=int, default=384)
     ap.add_argument("--seed", type=int, default=20261213)
+    ap.add_argument("--photos", choices=("base", "extended"), default="extended",
+                    help="training photo set (photos.py); the shipped model's shards 0-39 used 'base', 40+ 'extended'")
     args = ap.parse_args()
 
     os.makedirs(args.out, exist_ok=True)
-    names = photos.training_names()
+    names = photos.training_names(args.photos)
     rgb = {n: photos.load_rgb(n) for n in names}
     spec = PairSpec(size=(args.width, args.height))
     k = args.max_keypoints
