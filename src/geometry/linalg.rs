@@ -118,20 +118,22 @@ pub fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Full SVD of an `n × c` row-major matrix (`rows.len() == n`, each row of length `c`).
-/// Returns `(U (n×n), singular values (min(n,c), non-increasing), V (c×c))` as row-major vectors
+/// Thin SVD of an `n × c` row-major matrix (`rows.len() == n`, each row of length `c`).
+/// Returns `(U (max(n,c)×c), singular values (c, non-increasing), V (c×c))` as row-major vectors
 /// of rows. Fewer rows than columns are padded with zero rows (this does not change V's null space).
+/// Thin: the left singular vectors of the zero singular values beyond `c` are not computed (for the
+/// tall systems of the DLT fits, `n = 2 × correspondences`, the full `n × n` U would dominate the cost).
 pub fn svd_rows(rows: &[Vec<f64>], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
     let n = rows.len().max(c);
     let m = faer::Mat::<f64>::from_fn(n, c, |i, j| if i < rows.len() { rows[i][j] } else { 0.0 });
     if !m.col_iter().all(|col| col.iter().all(|v| v.is_finite())) {
         return Err(Error::invalid("matrix", "non-finite entry in an SVD input"));
     }
-    let svd = m.svd().map_err(|_| Error::invalid("matrix", "SVD did not converge"))?;
+    let svd = m.thin_svd().map_err(|_| Error::invalid("matrix", "SVD did not converge"))?;
     let u = svd.U();
     let v = svd.V();
     let s = svd.S().column_vector();
-    let uu = (0..n).map(|i| (0..n).map(|j| u[(i, j)]).collect()).collect();
+    let uu = (0..n).map(|i| (0..c).map(|j| u[(i, j)]).collect()).collect();
     let vv = (0..c).map(|i| (0..c).map(|j| v[(i, j)]).collect()).collect();
     let ss = (0..c.min(n)).map(|i| s[i]).collect();
     Ok((uu, ss, vv))
