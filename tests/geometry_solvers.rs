@@ -162,6 +162,37 @@ proptest! {
         prop_assert!(dist_projective(&est, &dlt[0]) < 1e-9);
     }
 
+    /// The homography decomposition recovers the true `(R, t / d, n)` of a plane-induced
+    /// `H = R + t nᵀ / d` given at any scale and sign (one of its four solutions, < 1e-9), and
+    /// every solution reproduces the normalised H.
+    #[test]
+    fn homography_decomposition_recovers_plane_pose(seed in any::<u64>(), s in 0.1f64..10.0, neg in any::<bool>()) {
+        let mut rng = SplitMix64(seed);
+        let r = rotation(&mut rng, 0.5);
+        let n = [rng.range(-0.5, 0.5), rng.range(-0.5, 0.5), 1.0];
+        let nn = linalg::dot(&n, &n).sqrt();
+        let n = n.map(|v| v / nn);
+        let d = rng.range(2.0, 8.0);
+        let t = [rng.range(-1.0, 1.0), rng.range(-0.5, 0.5), rng.range(-0.3, 0.3)];
+        let td = t.map(|v| v / d);
+        prop_assume!(linalg::dot(&td, &td).sqrt() > 0.02);
+        let h: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] + td[i] * n[j]));
+        // Both camera centres on the same side of the plane (det H > 0), as the decomposition assumes.
+        prop_assume!(linalg::det(&h) > 0.0);
+        let hs = linalg::scale(&h, if neg { -s } else { s });
+        let sols = pose::decompose_homography(&hs).expect("a decomposition");
+        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        let err = sols.iter().map(|(rr, tt, nc)| {
+            diff(rr.as_flattened(), r.as_flattened()).max(diff(tt, &td)).max(diff(nc, &n))
+        }).fold(f64::INFINITY, f64::min);
+        prop_assert!(err < 1e-9, "best solution off by {err}");
+        for (rr, tt, nc) in &sols {
+            let hr: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| rr[i][j] + tt[i] * nc[j]));
+            prop_assert!(diff(hr.as_flattened(), h.as_flattened()) < 1e-9);
+            prop_assert!((linalg::det(rr) - 1.0).abs() < 1e-9 && (linalg::dot(nc, nc) - 1.0).abs() < 1e-9);
+        }
+    }
+
     #[test]
     fn essential_linear_and_pose(seed in any::<u64>(), n in 8usize..50) {
         let (r, t, a, b) = scene(seed, n);
@@ -254,6 +285,22 @@ fn horn_decomposition_matches_svd() {
             assert!(found, "seed {seed}");
         }
     }
+}
+
+/// A rotation without translation (no observable plane), a singular and a non-finite matrix have
+/// no homography decomposition.
+#[test]
+fn homography_decomposition_degenerate_inputs() {
+    let r = pose::rotation_exp(&[0.1, -0.2, 0.05]);
+    assert!(pose::decompose_homography(&linalg::scale(&r, 3.0)).is_none());
+    assert!(pose::decompose_homography(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]).is_none());
+    let mut h = linalg::IDENTITY;
+    h[0][1] = f64::NAN;
+    assert!(pose::decompose_homography(&h).is_none());
+    // A small but observable translation still decomposes.
+    let mut h = r;
+    h[0][2] += 0.05;
+    assert!(pose::decompose_homography(&h).is_some());
 }
 
 /// On 20 000 seeded exact samples the allocation-free solver misses the true E (no solution

@@ -12,7 +12,7 @@
 //!
 //! Submodules: [`linalg`] (3×3 helpers, faer SVD/eigen), [`solvers`] (5-point essential, 7/8-point
 //! fundamental, DLT homography, weighted non-minimal fits, Hartley normalisation), [`pose`]
-//! (E → R, t with cheirality), [`sampler`] (uniform, PROSAC), [`magsac`] (MAGSAC++ estimators), [`metrics`] (epipolar distances, precision, pose error, AUC, mAA).
+//! (E → R, t with cheirality, homography decomposition), [`sampler`] (uniform, PROSAC), [`magsac`] (MAGSAC++ estimators), [`metrics`] (epipolar distances, precision, pose error, AUC, mAA).
 
 // Index loops mirror the formulas; `!(a > b)` comparisons are deliberate (they reject NaN).
 #![allow(

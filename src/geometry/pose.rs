@@ -134,3 +134,54 @@ pub fn rotation_exp(w: &[f64; 3]) -> Mat3 {
     }
     r
 }
+
+/// One solution `(R, t, n)` of [`decompose_homography`]: `H = R + t nᵀ`, `|n| = 1`.
+pub type PlanarPose = (Mat3, [f64; 3], [f64; 3]);
+
+/// The four `(R, t, n)` decompositions of a calibrated homography (Ma, Soatto, Košecká, Sastry,
+/// *An Invitation to 3-D Vision*, 2004, §5.3.3). A plane `nᵀ X0 = d` (camera 0's frame, `|n| = 1`,
+/// `d > 0`) seen by the cameras `X1 = R X0 + t` induces `x̃1 ∼ (R + (t / d) nᵀ) x̃0` on calibrated
+/// points; `h` is that matrix up to any non-zero scale (of either sign). It is first normalised to
+/// `Ĥ = ±h / σ₂(h)` with the sign making `det Ĥ > 0` (both camera centres on the same side of the
+/// plane, as for a plane that both cameras see); each returned `(R, t, n)` satisfies
+/// `R + t nᵀ = Ĥ`, so `t` is the translation divided by the plane's distance `d`. With the SVD
+/// `Ĥᵀ Ĥ = V diag(σ₁², 1, σ₃²) Vᵀ` and `uᵢ = (√(1 − σ₃²) v₁ ± √(σ₁² − 1) v₃) / √(σ₁² − σ₃²)`, the
+/// solutions are `R = [Ĥv₂, Ĥuᵢ, Ĥv₂ × Ĥuᵢ] [v₂, uᵢ, v₂ × uᵢ]ᵀ`, `n = v₂ × uᵢ`, `t = (Ĥ − R) n`, and
+/// the same two with `(n, t)` negated: two essential matrices `[t]ₓ R` up to sign. Of the four, those
+/// with `nᵀ x̃0 > 0` for the plane's points (in front of camera 0) are physical; generically two are.
+/// `None` for a non-finite or singular `h`, or when `σ₁ ≈ σ₃` (relative spread below 1e-12): a
+/// rotation without translation, whose plane is not observable.
+pub fn decompose_homography(h: &Mat3) -> Option<[PlanarPose; 4]> {
+    if !h.iter().flatten().all(|v| v.is_finite()) {
+        return None;
+    }
+    let (_, s, v) = linalg::svd3(h).ok()?;
+    if !(s[2] > 1e-12 * s[0]) {
+        return None;
+    }
+    let sign = if linalg::det(h) < 0.0 { -1.0 } else { 1.0 };
+    let hn = linalg::scale(h, sign / s[1]);
+    let (l1, l3) = ((s[0] / s[1]).powi(2), (s[2] / s[1]).powi(2));
+    if !(l1 - l3 > 1e-12 * l1) {
+        return None;
+    }
+    let col = |j: usize| [v[0][j], v[1][j], v[2][j]];
+    let (v1, v2, v3) = (col(0), col(1), col(2));
+    let (a, b, c) = ((1.0 - l3).max(0.0).sqrt(), (l1 - 1.0).max(0.0).sqrt(), (l1 - l3).sqrt());
+    let hv2 = linalg::mul_vec(&hn, &v2);
+    let solve = |sb: f64| {
+        let u: [f64; 3] = std::array::from_fn(|k| (a * v1[k] + sb * b * v3[k]) / c);
+        let hu = linalg::mul_vec(&hn, &u);
+        let n = linalg::cross(&v2, &u);
+        let (uu, ww) = ([v2, u, n], [hv2, hu, linalg::cross(&hv2, &hu)]);
+        // R = W Uᵀ with the columns above: R[i][j] = Σₖ W[i][k] U[j][k].
+        let r: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| ww[k][i] * uu[k][j]).sum()));
+        let hmr = linalg::mul_vec(&hn, &n);
+        let rn = linalg::mul_vec(&r, &n);
+        let t = [hmr[0] - rn[0], hmr[1] - rn[1], hmr[2] - rn[2]];
+        (r, t, n)
+    };
+    let neg = |p: &PlanarPose| (p.0, p.1.map(|x| -x), p.2.map(|x| -x));
+    let (p1, p2) = (solve(1.0), solve(-1.0));
+    Some([p1, p2, neg(&p1), neg(&p2)])
+}
