@@ -123,9 +123,21 @@ pub fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 /// of rows. Fewer rows than columns are padded with zero rows (this does not change V's null space).
 /// Thin: the left singular vectors of the zero singular values beyond `c` are not computed (for the
 /// tall systems of the DLT fits, `n = 2 × correspondences`, the full `n × n` U would dominate the cost).
-pub fn svd_rows(rows: &[Vec<f64>], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
+pub fn svd_rows<R: AsRef<[f64]>>(rows: &[R], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
+    svd_impl(rows, c, true)
+}
+
+/// The singular values and V of [`svd_rows`], without copying out U (the least-squares fits need
+/// only the right singular vectors).
+pub fn svd_right<R: AsRef<[f64]>>(rows: &[R], c: usize) -> Result<(Vec<f64>, Vec<Vec<f64>>)> {
+    let (_, s, v) = svd_impl(rows, c, false)?;
+    Ok((s, v))
+}
+
+/// [`svd_rows`]; U is returned empty unless `want_u`.
+fn svd_impl<R: AsRef<[f64]>>(rows: &[R], c: usize, want_u: bool) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
     let n = rows.len().max(c);
-    let m = faer::Mat::<f64>::from_fn(n, c, |i, j| if i < rows.len() { rows[i][j] } else { 0.0 });
+    let m = faer::Mat::<f64>::from_fn(n, c, |i, j| if i < rows.len() { rows[i].as_ref()[j] } else { 0.0 });
     if !m.col_iter().all(|col| col.iter().all(|v| v.is_finite())) {
         return Err(Error::invalid("matrix", "non-finite entry in an SVD input"));
     }
@@ -133,7 +145,7 @@ pub fn svd_rows(rows: &[Vec<f64>], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>,
     let u = svd.U();
     let v = svd.V();
     let s = svd.S().column_vector();
-    let uu = (0..n).map(|i| (0..c).map(|j| u[(i, j)]).collect()).collect();
+    let uu = if want_u { (0..n).map(|i| (0..c).map(|j| u[(i, j)]).collect()).collect() } else { Vec::new() };
     let vv = (0..c).map(|i| (0..c).map(|j| v[(i, j)]).collect()).collect();
     let ss = (0..c.min(n)).map(|i| s[i]).collect();
     Ok((uu, ss, vv))
@@ -141,8 +153,8 @@ pub fn svd_rows(rows: &[Vec<f64>], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>,
 
 /// The `k` right singular vectors of the smallest singular values of an `n × c` matrix, ordered
 /// from the smallest singular value's vector (index 0) upwards. Each has length `c` and unit norm.
-pub fn null_space(rows: &[Vec<f64>], c: usize, k: usize) -> Result<Vec<Vec<f64>>> {
-    let (_, _, v) = svd_rows(rows, c)?;
+pub fn null_space<R: AsRef<[f64]>>(rows: &[R], c: usize, k: usize) -> Result<Vec<Vec<f64>>> {
+    let (_, v) = svd_right(rows, c)?;
     Ok((0..k).map(|i| (0..c).map(|r| v[r][c - 1 - i]).collect()).collect())
 }
 

@@ -82,15 +82,9 @@ fn apply(t: &Mat3, p: &Point) -> [f64; 3] {
     [t[0][0] * p[0] + t[0][2], t[1][1] * p[1] + t[1][2], 1.0]
 }
 
-fn epipolar_row(a: &[f64; 3], b: &[f64; 3], s: f64) -> Vec<f64> {
+fn epipolar_row(a: &[f64; 3], b: &[f64; 3], s: f64) -> [f64; 9] {
     // coefficient of f_ij (row-major) in x̃1ᵀ F x̃0 is x1_i x0_j; `b` is x̃1, `a` is x̃0.
-    let mut r = Vec::with_capacity(9);
-    for bi in b {
-        for aj in a {
-            r.push(s * bi * aj);
-        }
-    }
-    r
+    std::array::from_fn(|k| s * b[k / 3] * a[k % 3])
 }
 
 /// Projects a 3×3 matrix onto rank 2 (zeroing its smallest singular value).
@@ -114,7 +108,7 @@ fn fundamental_linear(
     k: usize,
 ) -> Result<Option<(Vec<Mat3>, Mat3, Mat3)>> {
     let (Some(t0), Some(t1)) = (hartley(x0, w), hartley(x1, w)) else { return Ok(None) };
-    let rows: Vec<Vec<f64>> = (0..x0.len())
+    let rows: Vec<[f64; 9]> = (0..x0.len())
         .map(|i| epipolar_row(&apply(&t0, &x0[i]), &apply(&t1, &x1[i]), w.map_or(1.0, |w| w[i].sqrt())))
         .collect();
     let ns = linalg::null_space(&rows, 9, k)?;
@@ -244,10 +238,10 @@ pub fn homography_dlt(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<V
         let s = w.map_or(1.0, |w| w[i].sqrt());
         let a = apply(&t0, &x0[i]);
         let b = apply(&t1, &x1[i]);
-        rows.push(vec![0.0, 0.0, 0.0, -s * a[0], -s * a[1], -s, s * b[1] * a[0], s * b[1] * a[1], s * b[1]]);
-        rows.push(vec![s * a[0], s * a[1], s, 0.0, 0.0, 0.0, -s * b[0] * a[0], -s * b[0] * a[1], -s * b[0]]);
+        rows.push([0.0, 0.0, 0.0, -s * a[0], -s * a[1], -s, s * b[1] * a[0], s * b[1] * a[1], s * b[1]]);
+        rows.push([s * a[0], s * a[1], s, 0.0, 0.0, 0.0, -s * b[0] * a[0], -s * b[0] * a[1], -s * b[0]]);
     }
-    let (_, sv, v) = linalg::svd_rows(&rows, 9)?;
+    let (sv, v) = linalg::svd_right(&rows, 9)?;
     // A minimal sample with a rank drop (collinear points) has a second vanishing singular value.
     if sv.len() >= 8 && sv[7] <= 1e-10 * sv[0] {
         return Ok(vec![]);
@@ -405,9 +399,9 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
         let b: [Point; 5] = std::array::from_fn(|i| x1[i]);
         super::fivept::essential_5pt_minimal(&a, &b, true, &mut out)
     } else {
-        let rows: Vec<Vec<f64>> =
+        let rows: Vec<[f64; 9]> =
             (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
-        let (_, sv, v) = linalg::svd_rows(&rows, 9)?;
+        let (sv, v) = linalg::svd_right(&rows, 9)?;
         if sv[4] <= 1e-12 * sv[0] {
             return Ok(vec![]);
         }
@@ -424,9 +418,9 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
 /// ∝ (1, 1, 0), unit Frobenius norm.
 pub fn essential_5pt_reference(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
     check_input("5-point essential", x0, x1, None, 5)?;
-    let rows: Vec<Vec<f64>> =
+    let rows: Vec<[f64; 9]> =
         (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
-    let (_, sv, v) = linalg::svd_rows(&rows, 9)?;
+    let (sv, v) = linalg::svd_right(&rows, 9)?;
     if sv[4] <= 1e-12 * sv[0] {
         return Ok(vec![]); // rank-deficient sample (duplicate or degenerate points)
     }
@@ -544,10 +538,10 @@ pub(crate) fn essential_from_basis_action(basis: &[Mat3]) -> Vec<Mat3> {
 /// Input: `n ≥ 8` correspondences. Output: zero or one matrix.
 pub fn essential_linear(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<Vec<Mat3>> {
     check_input("weighted essential", x0, x1, w, 8)?;
-    let rows: Vec<Vec<f64>> = (0..x0.len())
+    let rows: Vec<[f64; 9]> = (0..x0.len())
         .map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], w.map_or(1.0, |w| w[i].sqrt())))
         .collect();
-    let (_, sv, v) = linalg::svd_rows(&rows, 9)?;
+    let (sv, v) = linalg::svd_right(&rows, 9)?;
     if sv[7] <= 1e-12 * sv[0] {
         return Ok(vec![]);
     }
