@@ -288,3 +288,59 @@ fn essential_degenerate_input_never_panics() {
     let nan = [[f64::NAN, 0.0]; 5];
     assert_eq!(openglue::geometry::fivept::essential_5pt_minimal(&nan, &z, true, &mut out), 0);
 }
+
+/// A near-planar scene like the geometry benchmark's: points on a fronto-parallel plane at depth
+/// 4–8 with ±1% depth jitter, rotation ≤ 15°, baseline 2–30% of the depth, f ∈ [300, 1500],
+/// 300 correspondences with noise 0.3–1.5 px and 10–70% uniform outliers in image 1.
+fn near_planar_scene(seed: u64) -> Scene {
+    let mut rng = SplitMix64(seed);
+    let f = rng.range(300.0, 1500.0);
+    let k = magsac::intrinsics(f, f, 320.0, 240.0);
+    let r = rotation(&mut rng, 15f64.to_radians());
+    let depth = rng.range(4.0, 8.0);
+    let dir = [rng.normal(), rng.normal(), rng.normal()];
+    let s = depth * rng.range(0.02, 0.3) / linalg::dot(&dir, &dir).sqrt();
+    let t = dir.map(|v| v * s);
+    let (noise, outliers) = (rng.range(0.3, 1.5), rng.range(0.1, 0.7));
+    let (mut x0, mut x1, mut inlier) = (vec![], vec![], vec![]);
+    while x0.len() < 300 {
+        let (u, v) = (rng.range(0.0, 640.0), rng.range(0.0, 480.0));
+        let z = depth * (1.0 + rng.range(-0.01, 0.01));
+        let p = [(u - 320.0) / f * z, (v - 240.0) / f * z, z];
+        let q = linalg::mul_vec(&r, &p);
+        let q = [q[0] + t[0], q[1] + t[1], q[2] + t[2]];
+        let b = [f * q[0] / q[2] + 320.0, f * q[1] / q[2] + 240.0];
+        if q[2] <= 0.1 || !(0.0..640.0).contains(&b[0]) || !(0.0..480.0).contains(&b[1]) {
+            continue;
+        }
+        let out = rng.uniform() < outliers;
+        x0.push([u + noise * rng.normal(), v + noise * rng.normal()]);
+        x1.push(if out {
+            [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]
+        } else {
+            [b[0] + noise * rng.normal(), b[1] + noise * rng.normal()]
+        });
+        inlier.push(!out);
+    }
+    Scene { r, t, k, x0, x1, inlier }
+}
+
+/// Near-planar scenes, where the epipolar fit is ill-conditioned and the RANSAC loop alone often
+/// ends near the plane's twin pose: with the plane-induced hypotheses at least 16 of 40 seeded
+/// scenes get a pose error below 5° (17 at the time of writing; the estimator without them: 14).
+#[test]
+fn essential_near_planar_scenes() {
+    let mut good = 0;
+    for seed in 0..40u64 {
+        let s = near_planar_scene(seed * 7919 + 3);
+        let cfg = MagsacConfig { seed, threshold: 2.0, min_iterations: 500, ..Default::default() };
+        let est = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &cfg).unwrap();
+        let err = est
+            .and_then(|e| e.pose)
+            .map_or(f64::INFINITY, |(r, t, _)| openglue::geometry::metrics::pose_error_deg(&s.r, &s.t, &r, &t));
+        println!("seed {seed}: pose error {err:.2}°");
+        good += usize::from(err < 5.0);
+    }
+    println!("{good} of 40 below 5°");
+    assert!(good >= 16, "{good} of 40 scenes below 5°");
+}

@@ -27,9 +27,21 @@
 //! far, it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
 //! (Levenberg–Marquardt on the essential manifold for E minimising the weighted Sampson error,
 //! Sampson-weighted 8-point for F, weighted DLT for H) with the weights `w(r)` of the current model; the polished
-//! model replaces it when its loss is lower. The final best model gets `10 · irls_iterations` more steps. The iteration budget is updated adaptively,
+//! model replaces it when its loss is lower. The final best model gets `10 · irls_iterations` more steps
+//! (for E: refinement over all correspondences, first with the scoring loss, then with the wider
+//! [`MagsacLoss::polishing`] loss). The iteration budget is updated adaptively,
 //! `N = ⌈log(1 − confidence) / log(1 − (I/n)^m)⌉` with `I` the number of points with `r ≤ τ`,
 //! bounded by `[min_iterations, max_iterations]`.
+//!
+//! # Near-planar scenes (E)
+//! When the points lie close to a plane, the epipolar constraint leaves the pose ill-determined
+//! along the family of essential matrices compatible with the plane's homography, and the loop
+//! often ends near the plane's "twin" pose. So the polished E competes with the plane-induced
+//! poses, as in COLMAP / ORB-SLAM-style model selection: a homography is fitted by MAGSAC++ to the
+//! inliers of E with the wider tolerance [`PLANAR_THRESHOLD`]` · τ` (parallax moves near-planar
+//! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
+//! its two essential matrices, and the model with the lowest [`MagsacLoss::polishing`] loss over
+//! all correspondences — the objective of the final polish — is reported.
 //!
 //! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
 //! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
@@ -259,6 +271,12 @@ pub const POLISH_CUTOFF: f64 = 1.5;
 
 const LUT_N: usize = 8192;
 
+/// Residual tolerance of the homography fit behind the plane-induced essential hypotheses, in units
+/// of τ (see the module documentation; the fit runs on the essential model's inliers).
+pub const PLANAR_THRESHOLD: f64 = 3.0;
+/// Iteration budget of that fit (on the inliers of E a plane, when there is one, holds most points).
+pub const PLANAR_ITERATIONS: usize = 50;
+
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
     pub fn new(threshold: f64) -> Self {
@@ -360,6 +378,11 @@ impl MagsacLoss {
         self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
     }
 
+    /// `Σᵢ ρ(rᵢ)` by [`MagsacLoss::loss_fast`].
+    pub fn total_fast(&self, res: &[f64]) -> f64 {
+        res.iter().map(|&r| self.loss_fast(r)).sum()
+    }
+
     /// `ρ(r)`, `r ≥ 0` in pixels.
     pub fn loss(&self, r: f64) -> f64 {
         if !(r <= self.threshold) {
@@ -429,6 +452,7 @@ struct Problem<'a> {
     c0: Vec<Point>,
     c1: Vec<Point>,
     loss: MagsacLoss,
+    k0: Mat3,
     k0i: Mat3,
     k1i: Mat3,
 }
@@ -564,6 +588,34 @@ impl Problem<'_> {
         linalg::normalize_projective(&pose::essential_from_rt(&r, &t))
     }
 
+    /// The plane-induced essential hypotheses of an essential model with residuals `res` (see the
+    /// module documentation): the homography of its inliers (`r ≤ τ`, pixels) by MAGSAC++ with
+    /// threshold [`PLANAR_THRESHOLD`]` · τ` and [`PLANAR_ITERATIONS`] iterations (σ-consensus++ only on
+    /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
+    /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive). Empty with fewer
+    /// than 8 inliers or without a homography.
+    fn planar_essentials(&self, res: &[f64], seed: u64) -> Vec<Mat3> {
+        let idx: Vec<usize> = (0..res.len()).filter(|&i| res[i] <= self.loss.threshold).collect();
+        if idx.len() < 8 {
+            return Vec::new();
+        }
+        let a: Vec<Point> = idx.iter().map(|&i| self.px0[i]).collect();
+        let b: Vec<Point> = idx.iter().map(|&i| self.px1[i]).collect();
+        let cfg = MagsacConfig {
+            threshold: PLANAR_THRESHOLD * self.loss.threshold,
+            min_iterations: PLANAR_ITERATIONS,
+            max_iterations: PLANAR_ITERATIONS,
+            irls_iterations: 0,
+            seed,
+            ..Default::default()
+        };
+        let Ok(Some(h)) = estimate(ModelKind::Homography, &a, &b, None, &cfg) else { return Vec::new() };
+        let hc = linalg::mul(&linalg::mul(&self.k1i, &h.model), &self.k0);
+        let Some(sols) = pose::decompose_homography(&hc) else { return Vec::new() };
+        // Solutions 2 and 3 negate (t, n) of 0 and 1: the same essential matrices up to sign.
+        sols[..2].iter().filter_map(|(r, t, _)| linalg::normalize_projective(&pose::essential_from_rt(r, t))).collect()
+    }
+
     /// Weighted least squares from the MAGSAC++ weights `w` of the current model `cur`. For E and F
     /// the algebraic residual is divided by the Sampson denominator of `cur` (pixels), so the fit
     /// minimises `Σ wᵢ · sampsonᵢ²` to first order (for E the calibrated algebraic residual equals
@@ -610,7 +662,7 @@ fn polish(prob: &Problem<'_>, model: Mat3, l: f64, mut res: Vec<f64>, iters: usi
         let Some(p) = prob.weighted(&cur, &w) else { break };
         let mut pres = Vec::with_capacity(res.len());
         prob.residuals(&p, &mut pres);
-        let pl: f64 = pres.iter().map(|&r| loss.loss_fast(r)).sum();
+        let pl = loss.total_fast(&pres);
         if pl < cur_l {
             cur = p;
             cur_l = pl;
@@ -687,7 +739,7 @@ pub fn estimate(
     } else {
         (x0.to_vec(), x1.to_vec())
     };
-    let prob = Problem { kind, px0: x0, px1: x1, c0, c1, loss: MagsacLoss::new(cfg.threshold), k0i, k1i };
+    let prob = Problem { kind, px0: x0, px1: x1, c0, c1, loss: MagsacLoss::new(cfg.threshold), k0, k0i, k1i };
     let n = x0.len();
     let mut sampler = match &cfg.prosac_confidence {
         Some(c) => Sampler::prosac(c, m, cfg.seed),
@@ -745,7 +797,24 @@ pub fn estimate(
         // the reference implementation (kept unconditionally: it optimises a different objective).
         let (m1, l1) = prob.lo_essential(&model, l, &res.clone(), f64::INFINITY, 50, &mut scratch);
         prob.residuals(&m1, &mut res);
-        prob.polish_essential(&m1, l1, &res.clone(), 50, &mut scratch)
+        let (m2, l2) = prob.polish_essential(&m1, l1, &res.clone(), 50, &mut scratch);
+        // Near-planar scenes: the plane-induced poses compete under the polishing loss.
+        prob.residuals(&m2, &mut res);
+        let pl = MagsacLoss::polishing(cfg.threshold);
+        let mut best = (m2, pl.total_fast(&res));
+        let mut pres = Vec::with_capacity(n);
+        for e in prob.planar_essentials(&res, cfg.seed) {
+            prob.residuals(&e, &mut pres);
+            let c = pl.total_fast(&pres);
+            if c < best.1 {
+                best = (e, c);
+            }
+        }
+        if best.0 == m2 {
+            (m2, l2)
+        } else {
+            (best.0, prob.bounded_loss(&best.0, f64::INFINITY).unwrap_or(f64::INFINITY))
+        }
     } else {
         polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1))
     };
