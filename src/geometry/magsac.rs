@@ -18,7 +18,8 @@
 //!
 //! The model's loss is `L = Σᵢ ρ(rᵢ)` (lower is better); its score is `1 / L`, as danini/magsac
 //! reports it. The incomplete gammas are evaluated exactly (series / continued fraction); scoring in
-//! the loop interpolates an exact 8193-entry table of ρ over `r² ∈ [0, τ²]` (error < 1e-6 · ρ(τ)).
+//! the loop interpolates an exact 8193-entry table of ρ over `r² ∈ [0, τ²]` (error < 1e-6 · ρ(τ)), and
+//! the IRLS weights one of w.
 //!
 //! # Loop
 //! Each iteration draws a minimal sample (uniform or PROSAC, see [`super::sampler`]), solves it
@@ -658,7 +659,7 @@ fn polish(prob: &Problem<'_>, model: Mat3, l: f64, mut res: Vec<f64>, iters: usi
     let loss = &prob.loss;
     let (mut cur, mut cur_l) = (model, l);
     for _ in 0..iters {
-        let w: Vec<f64> = res.iter().map(|&r| loss.weight(r)).collect();
+        let w: Vec<f64> = res.iter().map(|&r| loss.weight_fast(r)).collect();
         let Some(p) = prob.weighted(&cur, &w) else { break };
         let mut pres = Vec::with_capacity(res.len());
         prob.residuals(&p, &mut pres);
