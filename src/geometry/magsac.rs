@@ -41,8 +41,11 @@
 //! poses, as in COLMAP / ORB-SLAM-style model selection: a homography is fitted by MAGSAC++ to the
 //! inliers of E with the wider tolerance [`PLANAR_THRESHOLD`]` · τ` (parallax moves near-planar
 //! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
-//! its two essential matrices, and the model with the lowest [`MagsacLoss::polishing`] loss over
-//! all correspondences — the objective of the final polish — is reported.
+//! its two essential matrices. When the decomposition is unambiguous — the polishing loss
+//! ([`MagsacLoss::polishing`], over all correspondences: the objective of the final polish) of one
+//! of them is lower than the other's by [`PLANAR_MARGIN`] (the twins of a nearly flat scene often fit
+//! about equally well; ORB-SLAM's initialisation likewise requires a clear winner) — that one
+//! replaces the polished E when its polishing loss is lower.
 //!
 //! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
 //! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
@@ -275,6 +278,9 @@ const LUT_N: usize = 8192;
 /// Residual tolerance of the homography fit behind the plane-induced essential hypotheses, in units
 /// of τ (see the module documentation; the fit runs on the essential model's inliers).
 pub const PLANAR_THRESHOLD: f64 = 3.0;
+/// The plane's two poses must differ in polishing loss by this fraction for the better one to compete
+/// with the polished E (the twins of a nearly flat scene often explain the data about equally well).
+pub const PLANAR_MARGIN: f64 = 0.02;
 /// Iteration budget of that fit (on the inliers of E a plane, when there is one, holds most points).
 pub const PLANAR_ITERATIONS: usize = 50;
 
@@ -799,22 +805,24 @@ pub fn estimate(
         let (m1, l1) = prob.lo_essential(&model, l, &res.clone(), f64::INFINITY, 50, &mut scratch);
         prob.residuals(&m1, &mut res);
         let (m2, l2) = prob.polish_essential(&m1, l1, &res.clone(), 50, &mut scratch);
-        // Near-planar scenes: the plane-induced poses compete under the polishing loss.
+        // Near-planar scenes: an unambiguous plane-induced pose competes under the polishing loss.
         prob.residuals(&m2, &mut res);
         let pl = MagsacLoss::polishing(cfg.threshold);
-        let mut best = (m2, pl.total_fast(&res));
         let mut pres = Vec::with_capacity(n);
-        for e in prob.planar_essentials(&res, cfg.seed) {
-            prob.residuals(&e, &mut pres);
-            let c = pl.total_fast(&pres);
-            if c < best.1 {
-                best = (e, c);
+        let mut cands: Vec<(f64, Mat3)> = prob
+            .planar_essentials(&res, cfg.seed)
+            .into_iter()
+            .map(|e| {
+                prob.residuals(&e, &mut pres);
+                (pl.total_fast(&pres), e)
+            })
+            .collect();
+        cands.sort_by(|a, b| a.0.total_cmp(&b.0));
+        match cands.as_slice() {
+            [(c, e), (c2, _)] if *c2 > (1.0 + PLANAR_MARGIN) * c && *c < pl.total_fast(&res) => {
+                (*e, prob.bounded_loss(e, f64::INFINITY).unwrap_or(f64::INFINITY))
             }
-        }
-        if best.0 == m2 {
-            (m2, l2)
-        } else {
-            (best.0, prob.bounded_loss(&best.0, f64::INFINITY).unwrap_or(f64::INFINITY))
+            _ => (m2, l2),
         }
     } else {
         polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1))
