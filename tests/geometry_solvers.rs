@@ -41,6 +41,12 @@ fn dist_projective(a: &Mat3, b: &Mat3) -> f64 {
     d.min(s).sqrt()
 }
 
+/// Distance of the solution nearest to `truth` ([`dist_projective`]; infinite for none, NaN-safe:
+/// a NaN distance never counts as near).
+fn nearest(sols: &[Mat3], truth: &Mat3) -> f64 {
+    sols.iter().map(|e| dist_projective(e, truth)).filter(|d| !d.is_nan()).fold(f64::INFINITY, f64::min)
+}
+
 fn algebraic(f: &Mat3, a: &Point, b: &Point) -> f64 {
     let v = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
     (b[0] * v[0] + b[1] * v[1] + v[2]) / linalg::norm(f)
@@ -67,7 +73,7 @@ proptest! {
         let (pa, pb) = (to_pixels(&a, &k0), to_pixels(&b, &k1));
         let sols = solvers::fundamental_7pt(&pa, &pb).unwrap();
         prop_assert!(!sols.is_empty() && sols.len() <= 3);
-        let best = sols.iter().map(|f| dist_projective(f, &f_true)).fold(f64::INFINITY, f64::min);
+        let best = nearest(&sols, &f_true);
         prop_assert!(best < 1e-7, "best {best}");
         for f in &sols {
             prop_assert!(linalg::det(f).abs() < 1e-9);
@@ -229,7 +235,7 @@ proptest! {
                 prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
             }
         }
-        let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        let best = nearest(&sols, &e_true);
         prop_assert!(best < 1e-7, "best {best}");
     }
 
@@ -257,11 +263,10 @@ proptest! {
                 }
             }
         }
-        let best = fast.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
+        let best = nearest(&fast, &e_true);
         prop_assert!(best < 1e-7, "best {best}");
-        let near = |e: &Mat3, set: &[Mat3]| set.iter().map(|f| dist_projective(e, f)).fold(f64::INFINITY, f64::min);
-        let unmatched_fast = fast.iter().filter(|e| near(e, &reference) > 1e-6).count();
-        let unmatched_ref = reference.iter().filter(|e| near(e, &fast) > 1e-6).count();
+        let unmatched_fast = fast.iter().filter(|e| nearest(&reference, e) > 1e-6).count();
+        let unmatched_ref = reference.iter().filter(|e| nearest(&fast, e) > 1e-6).count();
         prop_assert!(unmatched_fast <= 1 && unmatched_ref <= 1,
             "fast {} vs reference {} solutions, {unmatched_fast}/{unmatched_ref} unmatched", fast.len(), reference.len());
     }
@@ -311,11 +316,7 @@ fn five_point_recovery_rate() {
     for seed in 0..20_000u64 {
         let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
         let e_true = pose::essential_from_rt(&r, &t);
-        // NaN-safe "no solution within 1e-7".
-        let missed = |sols: Vec<Mat3>| {
-            let best = sols.iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
-            usize::from(best.is_nan() || best >= 1e-7)
-        };
+        let missed = |sols: Vec<Mat3>| usize::from(nearest(&sols, &e_true) >= 1e-7);
         fast_missed += missed(solvers::essential_5pt(&a, &b).unwrap());
         ref_missed += missed(solvers::essential_5pt_reference(&a, &b).unwrap());
     }
@@ -450,9 +451,9 @@ fn five_point_without_fallback_recovery_rate() {
         let (a, b): ([Point; 5], [Point; 5]) = (std::array::from_fn(|i| a[i]), std::array::from_fn(|i| b[i]));
         let mut out = [[[0.0; 3]; 3]; 10];
         let n = fivept::essential_5pt_minimal(&a, &b, false, &mut out);
-        let best = out[..n].iter().map(|e| dist_projective(e, &e_true)).fold(f64::INFINITY, f64::min);
-        missed7 += usize::from(best.is_nan() || best >= 1e-7);
-        missed5 += usize::from(best.is_nan() || best >= 1e-5);
+        let best = nearest(&out[..n], &e_true);
+        missed7 += usize::from(best >= 1e-7);
+        missed5 += usize::from(best >= 1e-5);
     }
     println!("missed without fallback: {missed7} (1e-7), {missed5} (1e-5) of 20000");
     assert!(missed7 <= 30 && missed5 <= 5, "missed {missed7} (1e-7), {missed5} (1e-5)");

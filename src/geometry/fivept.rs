@@ -187,13 +187,11 @@ const ACCEPT_TOL: f64 = 1e-9;
 
 /// Monomial values (in [`MONO`] order) and their partial derivatives at `p = (x, y, z)`.
 fn monomials(p: &[f64; 3]) -> ([f64; 20], [[f64; 20]; 3]) {
-    let pw = |v: f64| [1.0, v, v * v, v * v * v];
-    let w = [pw(p[0]), pw(p[1]), pw(p[2])];
-    let mut v = [0.0; 20];
+    let w = powers(p);
+    let v = monomial_values(&w);
     let mut d = [[0.0; 20]; 3];
     for (k, e) in MONO.iter().enumerate() {
         let e = [e[0] as usize, e[1] as usize, e[2] as usize];
-        v[k] = w[0][e[0]] * w[1][e[1]] * w[2][e[2]];
         for a in 0..3 {
             if e[a] > 0 {
                 let mut t = e[a] as f64;
@@ -210,19 +208,32 @@ fn monomials(p: &[f64; 3]) -> ([f64; 20], [[f64; 20]; 3]) {
 /// Whether `p` solves the 10 cubic constraints to the acceptance tolerance of [`polish`] (the
 /// residual without the Jacobian).
 fn solves(m: &[[f64; 20]; 10], m_norm: f64, p: &[f64; 3]) -> bool {
-    let pw = |v: f64| [1.0, v, v * v, v * v * v];
-    let w = [pw(p[0]), pw(p[1]), pw(p[2])];
-    let mut v = [0.0; 20];
-    for (k, e) in MONO.iter().enumerate() {
-        v[k] = w[0][e[0] as usize] * w[1][e[1] as usize] * w[2][e[2] as usize];
-    }
+    let v = monomial_values(&powers(p));
     let mut norm = 0.0;
     for row in m {
         let f: f64 = row.iter().zip(&v).map(|(a, b)| a * b).sum();
         norm += f * f;
     }
-    let vn: f64 = v.iter().map(|x| x * x).sum();
-    norm.sqrt() <= ACCEPT_TOL * m_norm * vn.sqrt()
+    norm.sqrt() <= ACCEPT_TOL * m_norm * monomial_norm(&v)
+}
+
+/// `[1, v, v², v³]` for each of x, y, z.
+fn powers(p: &[f64; 3]) -> [[f64; 4]; 3] {
+    let pw = |v: f64| [1.0, v, v * v, v * v * v];
+    [pw(p[0]), pw(p[1]), pw(p[2])]
+}
+
+/// The 20 monomials of [`MONO`] from [`powers`].
+fn monomial_values(w: &[[f64; 4]; 3]) -> [f64; 20] {
+    std::array::from_fn(|k| {
+        let e = MONO[k];
+        w[0][e[0] as usize] * w[1][e[1] as usize] * w[2][e[2] as usize]
+    })
+}
+
+/// Euclidean norm of a monomial vector (the scale of the acceptance test).
+fn monomial_norm(v: &[f64; 20]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
 
 /// Up to 4 Gauss–Newton steps on the 10 cubic constraints `M · monomials(x, y, z) = 0` from the
@@ -246,7 +257,7 @@ fn polish(m: &[[f64; 20]; 10], m_norm: f64, mut p: [f64; 3]) -> ([f64; 3], bool)
     };
     let (mut f, mut j) = residual(&p);
     let mut norm: f64 = f.iter().map(|v| v * v).sum();
-    let vnorm = |p: &[f64; 3]| monomials(p).0.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let vnorm = |p: &[f64; 3]| monomial_norm(&monomial_values(&powers(p)));
     for _ in 0..4 {
         // Converged to rounding level: stop.
         if norm.sqrt() <= 1e-4 * ACCEPT_TOL * m_norm * vnorm(&p) {
