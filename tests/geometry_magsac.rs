@@ -291,8 +291,9 @@ fn essential_degenerate_input_never_panics() {
 
 /// A near-planar scene like the geometry benchmark's: points on a fronto-parallel plane at depth
 /// 4–8 with ±1% depth jitter, rotation ≤ 15°, baseline 2–30% of the depth, f ∈ [300, 1500],
-/// 300 correspondences with noise 0.3–1.5 px and 10–70% uniform outliers in image 1.
-fn near_planar_scene(seed: u64) -> Scene {
+/// 300 correspondences with noise 0.3–1.5 px and 10–70% uniform outliers in image 1. `None` when the
+/// drawn pose leaves too few plane points visible in image 1.
+fn near_planar_scene(seed: u64) -> Option<Scene> {
     let mut rng = SplitMix64(seed);
     let f = rng.range(300.0, 1500.0);
     let k = magsac::intrinsics(f, f, 320.0, 240.0);
@@ -303,7 +304,12 @@ fn near_planar_scene(seed: u64) -> Scene {
     let t = dir.map(|v| v * s);
     let (noise, outliers) = (rng.range(0.3, 1.5), rng.range(0.1, 0.7));
     let (mut x0, mut x1, mut inlier) = (vec![], vec![], vec![]);
+    let mut attempts = 0;
     while x0.len() < 300 {
+        attempts += 1;
+        if attempts > 100_000 {
+            return None;
+        }
         let (u, v) = (rng.range(0.0, 640.0), rng.range(0.0, 480.0));
         let z = depth * (1.0 + rng.range(-0.01, 0.01));
         let p = [(u - 320.0) / f * z, (v - 240.0) / f * z, z];
@@ -322,17 +328,20 @@ fn near_planar_scene(seed: u64) -> Scene {
         });
         inlier.push(!out);
     }
-    Scene { r, t, k, x0, x1, inlier }
+    Some(Scene { r, t, k, x0, x1, inlier })
 }
 
 /// Near-planar scenes, where the epipolar fit is ill-conditioned and the RANSAC loop alone often
-/// ends near the plane's twin pose: with the plane-induced hypotheses at least 16 of 40 seeded
-/// scenes get a pose error below 5° (17 at the time of writing; the estimator without them: 14).
+/// ends near the plane's twin pose: with the plane-induced hypotheses (polished twins; the plane's
+/// own pose when it holds ≥ 95% of the inliers) at least 70 of the 158 generated scenes (2 of 160
+/// seeds draw a pose that leaves the plane out of view) get a pose error below 5°: 74 at the time of
+/// writing, 69 with the unpolished twins and a 2% margin that came before.
 #[test]
 fn essential_near_planar_scenes() {
-    let mut good = 0;
-    for seed in 0..40u64 {
-        let s = near_planar_scene(seed * 7919 + 3);
+    let (mut good, mut count) = (0, 0);
+    for seed in 0..160u64 {
+        let Some(s) = near_planar_scene(seed * 7919 + 3) else { continue };
+        count += 1;
         let cfg = MagsacConfig { seed, threshold: 2.0, min_iterations: 500, ..Default::default() };
         let est = magsac::estimate(ModelKind::Essential, &s.x0, &s.x1, Some((&s.k, &s.k)), &cfg).unwrap();
         let err = est
@@ -341,6 +350,7 @@ fn essential_near_planar_scenes() {
         println!("seed {seed}: pose error {err:.2}°");
         good += usize::from(err < 5.0);
     }
-    println!("{good} of 40 below 5°");
-    assert!(good >= 16, "{good} of 40 scenes below 5°");
+    println!("{good} of {count} below 5°");
+    assert_eq!(count, 158);
+    assert!(good >= 70, "{good} of {count} scenes below 5°");
 }

@@ -24,11 +24,11 @@
 //! # Loop
 //! Each iteration draws a minimal sample (uniform or PROSAC, see [`super::sampler`]), solves it
 //! (5-point E, 7-point F, closed-form 4-point H [`solvers::homography_4pt`]), and scores every
-//! solution. When a solution beats the best so
-//! far, it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
+//! solution. When a solution beats the best so far (for E: the best unpolished solution so far,
+//! PoseLib's local-optimisation trigger), it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
 //! (Levenberg–Marquardt on the essential manifold for E minimising the weighted Sampson error,
 //! Sampson-weighted 8-point for F, weighted DLT for H) with the weights `w(r)` of the current model; the polished
-//! model replaces it when its loss is lower. The final best model gets `10 · irls_iterations` more steps
+//! model replaces the best when its loss is lower. The final best model gets `10 · irls_iterations` more steps
 //! (for E: refinement over all correspondences, first with the scoring loss, then with the wider
 //! [`MagsacLoss::polishing`] loss). The iteration budget is updated adaptively,
 //! `N = ⌈log(1 − confidence) / log(1 − (I/n)^m)⌉` with `I` the number of points with `r ≤ τ`,
@@ -41,11 +41,14 @@
 //! poses, as in COLMAP / ORB-SLAM-style model selection: a homography is fitted by MAGSAC++ to the
 //! inliers of E with the wider tolerance [`PLANAR_THRESHOLD`]` · τ` (parallax moves near-planar
 //! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
-//! its two essential matrices. When the decomposition is unambiguous — the polishing loss
-//! ([`MagsacLoss::polishing`], over all correspondences: the objective of the final polish) of one
-//! of them is lower than the other's by [`PLANAR_MARGIN`] (the twins of a nearly flat scene often fit
-//! about equally well; ORB-SLAM's initialisation likewise requires a clear winner) — that one
-//! replaces the polished E when its polishing loss is lower.
+//! its two essential matrices, and each is polished like E (refinement over all correspondences with
+//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins —
+//! unless the plane explains at least [`PLANAR_DOMINANCE`] of E's inliers: then the scene is planar,
+//! and the *unpolished* plane-induced pose of the twin whose polished version fits better is
+//! reported (on a plane the homography's two constraints per point fix the pose; refining the
+//! epipolar constraint, ill-conditioned there, fits the noise — on `scripts/bench_geometry.py`'s
+//! near-planar scenes, 8 seeds × 25, reporting the polished winner instead gives AUC@10 0.44 and
+//! AUC@20 0.54, this rule 0.50 and 0.59).
 //!
 //! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
 //! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
@@ -278,11 +281,12 @@ const LUT_N: usize = 8192;
 /// Residual tolerance of the homography fit behind the plane-induced essential hypotheses, in units
 /// of τ (see the module documentation; the fit runs on the essential model's inliers).
 pub const PLANAR_THRESHOLD: f64 = 3.0;
-/// The plane's two poses must differ in polishing loss by this fraction for the better one to compete
-/// with the polished E (the twins of a nearly flat scene often explain the data about equally well).
-pub const PLANAR_MARGIN: f64 = 0.02;
 /// Iteration budget of that fit (on the inliers of E a plane, when there is one, holds most points).
 pub const PLANAR_ITERATIONS: usize = 50;
+/// When the plane's homography explains this fraction of the essential model's inliers, the scene is
+/// treated as planar and the plane-induced pose is reported (its 8 constraints per point pair fix the
+/// pose better than the epipolar constraint, which is ill-conditioned on a plane).
+pub const PLANAR_DOMINANCE: f64 = 0.95;
 
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
@@ -599,12 +603,13 @@ impl Problem<'_> {
     /// module documentation): the homography of its inliers (`r ≤ τ`, pixels) by MAGSAC++ with
     /// threshold [`PLANAR_THRESHOLD`]` · τ` and [`PLANAR_ITERATIONS`] iterations (σ-consensus++ only on
     /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
-    /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive). Empty with fewer
-    /// than 8 inliers or without a homography.
-    fn planar_essentials(&self, res: &[f64], seed: u64) -> Vec<Mat3> {
+    /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), and the fraction of
+    /// the inliers within the homography's tolerance. No twins with fewer than 8 inliers or without a
+    /// homography.
+    fn planar_essentials(&self, res: &[f64], seed: u64) -> (Vec<Mat3>, f64) {
         let idx: Vec<usize> = (0..res.len()).filter(|&i| res[i] <= self.loss.threshold).collect();
         if idx.len() < 8 {
-            return Vec::new();
+            return (Vec::new(), 0.0);
         }
         let a: Vec<Point> = idx.iter().map(|&i| self.px0[i]).collect();
         let b: Vec<Point> = idx.iter().map(|&i| self.px1[i]).collect();
@@ -616,11 +621,50 @@ impl Problem<'_> {
             seed,
             ..Default::default()
         };
-        let Ok(Some(h)) = estimate(ModelKind::Homography, &a, &b, None, &cfg) else { return Vec::new() };
+        let Ok(Some(h)) = estimate(ModelKind::Homography, &a, &b, None, &cfg) else { return (Vec::new(), 0.0) };
+        let frac = h.num_inliers as f64 / idx.len() as f64;
         let hc = linalg::mul(&linalg::mul(&self.k1i, &h.model), &self.k0);
-        let Some(sols) = pose::decompose_homography(&hc) else { return Vec::new() };
+        let Some(sols) = pose::decompose_homography(&hc) else { return (Vec::new(), frac) };
         // Solutions 2 and 3 negate (t, n) of 0 and 1: the same essential matrices up to sign.
-        sols[..2].iter().filter_map(|(r, t, _)| linalg::normalize_projective(&pose::essential_from_rt(r, t))).collect()
+        (
+            sols[..2]
+                .iter()
+                .filter_map(|(r, t, _)| linalg::normalize_projective(&pose::essential_from_rt(r, t)))
+                .collect(),
+            frac,
+        )
+    }
+
+    /// The near-planar competition (see the module documentation) for the polished essential model
+    /// `e` (MAGSAC++ loss `l`, residuals `res`): each plane-induced pose of [`Problem::planar_essentials`]
+    /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among `e` and
+    /// the polished twins wins. When the plane explains at least [`PLANAR_DOMINANCE`] of the inliers of
+    /// `e`, the unpolished plane-induced pose of the twin whose polished version fits better is
+    /// returned instead. Returns the model and its MAGSAC++ loss.
+    fn planar_select(&self, e: Mat3, l: f64, res: &[f64], seed: u64, scratch: &mut Scratch) -> (Mat3, f64) {
+        let (twins, plane_fraction) = self.planar_essentials(res, seed);
+        let pl = MagsacLoss::polishing(self.loss.threshold);
+        let mut pres = Vec::with_capacity(res.len());
+        let mut best = (pl.total_fast(res), e, l);
+        // (polishing loss, index) of the better polished twin.
+        let mut best_twin = (f64::INFINITY, 0);
+        for (j, twin) in twins.iter().enumerate() {
+            self.residuals(twin, &mut pres);
+            let (polished, polished_l) = self.polish_essential(twin, f64::INFINITY, &pres.clone(), 50, scratch);
+            self.residuals(&polished, &mut pres);
+            let c = pl.total_fast(&pres);
+            if c < best_twin.0 {
+                best_twin = (c, j);
+            }
+            if c < best.0 {
+                best = (c, polished, polished_l);
+            }
+        }
+        if twins.len() == 2 && plane_fraction >= PLANAR_DOMINANCE {
+            let twin = twins[best_twin.1];
+            return (twin, self.bounded_loss(&twin, f64::INFINITY).unwrap_or(f64::INFINITY));
+        }
+        (best.1, best.2)
     }
 
     /// Weighted least squares from the MAGSAC++ weights `w` of the current model `cur`. For E and F
@@ -755,6 +799,7 @@ pub fn estimate(
     let count = |res: &[f64]| res.iter().filter(|&&r| r <= cfg.threshold).count();
 
     let mut best: Option<(Mat3, f64)> = None;
+    let mut best_raw = f64::INFINITY;
     let mut res = Vec::with_capacity(n);
     let mut sample = Vec::with_capacity(m);
     let mut scratch = Scratch::default();
@@ -769,14 +814,26 @@ pub fn estimate(
         prob.minimal(&sample, &mut models);
         for model in models.iter() {
             // Score with early exit once the loss cannot beat the best so far.
-            let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
+            // For E, local optimisation runs when a minimal model beats the best *minimal* model so
+            // far (PoseLib's trigger): a good sample's raw model rarely beats an already-refined one,
+            // so comparing against the refined best would leave better basins unexplored. (For F and
+            // H, measured neither way, the refined best stays the bar.)
+            let bound = match (kind, &best) {
+                (ModelKind::Essential, _) => best_raw,
+                (_, Some(b)) => b.1,
+                (_, None) => f64::INFINITY,
+            };
             let Some(l) = prob.bounded_loss(model, bound) else { continue };
+            best_raw = best_raw.min(l);
             prob.residuals(model, &mut res);
             let (cur, cur_l) = if kind == ModelKind::Essential {
                 prob.lo_essential(model, l, &res, lo_radius, 4 * cfg.irls_iterations, &mut scratch)
             } else {
                 polish(&prob, *model, l, res.clone(), cfg.irls_iterations)
             };
+            if best.as_ref().is_some_and(|b| b.1 <= cur_l) {
+                continue;
+            }
             prob.residuals(&cur, &mut res);
             let inl = count(&res);
             best = Some((cur, cur_l));
@@ -805,25 +862,8 @@ pub fn estimate(
         let (m1, l1) = prob.lo_essential(&model, l, &res.clone(), f64::INFINITY, 50, &mut scratch);
         prob.residuals(&m1, &mut res);
         let (m2, l2) = prob.polish_essential(&m1, l1, &res.clone(), 50, &mut scratch);
-        // Near-planar scenes: an unambiguous plane-induced pose competes under the polishing loss.
         prob.residuals(&m2, &mut res);
-        let pl = MagsacLoss::polishing(cfg.threshold);
-        let mut pres = Vec::with_capacity(n);
-        let mut cands: Vec<(f64, Mat3)> = prob
-            .planar_essentials(&res, cfg.seed)
-            .into_iter()
-            .map(|e| {
-                prob.residuals(&e, &mut pres);
-                (pl.total_fast(&pres), e)
-            })
-            .collect();
-        cands.sort_by(|a, b| a.0.total_cmp(&b.0));
-        match cands.as_slice() {
-            [(c, e), (c2, _)] if *c2 > (1.0 + PLANAR_MARGIN) * c && *c < pl.total_fast(&res) => {
-                (*e, prob.bounded_loss(e, f64::INFINITY).unwrap_or(f64::INFINITY))
-            }
-            _ => (m2, l2),
-        }
+        prob.planar_select(m2, l2, &res, cfg.seed, &mut scratch)
     } else {
         polish(&prob, model, l, res.clone(), 10 * cfg.irls_iterations.max(1))
     };
