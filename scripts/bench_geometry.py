@@ -14,9 +14,11 @@ the process (`estimate_ms`, no parsing or I/O), like the Python timings of cv2/P
 the interpreter's start but include the Python↔C++ conversion); "openglue-rs process" spawns the
 binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
-Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0] [--bin target/release/openglue]
-       [--rust-only] [--no-process]
-       (--seed draws other scenes: check settings tuned on seed 0 on another seed)
+Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0 | --seeds 0-7]
+       [--bin target/release/openglue] [--rust-only] [--no-process]
+       (--seed draws other scenes: check settings tuned on seed 0 on another seed; --seeds runs
+       several seeds, prints each seed's table and then the pooled one, split into general and
+       near-planar scenes)
        (build first: cargo build --release)
 """
 import argparse
@@ -152,10 +154,42 @@ def main():
     ap.add_argument("--bin", default="target/release/openglue")
     ap.add_argument("--threshold", type=float, default=2.0, help="pixels, for all three")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", help="several seeds, e.g. 0-7 or 0,3,5: per-seed and pooled tables")
     ap.add_argument("--rust-only", action="store_true", help="skip cv2 and PoseLib")
     ap.add_argument("--no-process", action="store_true", help="skip the process-per-scene run of openglue-rs")
     a = ap.parse_args()
-    rng = np.random.default_rng(a.seed)
+    if a.seeds:
+        seeds = [int(v) for v in a.seeds.split(",")] if "-" not in a.seeds else list(
+            range(int(a.seeds.split("-")[0]), int(a.seeds.split("-")[1]) + 1))
+    else:
+        seeds = [a.seed]
+    pooled, planar = None, []
+    for seed in seeds:
+        res = run_seed(a, seed)
+        print(f"seed {seed}: {a.scenes} scenes (every 4th near-planar), threshold {a.threshold} px")
+        print_table(res)
+        planar += [s % 4 == 3 for s in range(a.scenes)]
+        if pooled is None:
+            pooled = {m: ([], []) for m in res}
+        for m, (errs, times) in res.items():
+            pooled[m][0].extend(errs)
+            pooled[m][1].extend(times)
+    if len(seeds) > 1:
+        planar = np.array(planar)
+        for title, mask in [("all", np.ones(len(planar), bool)), ("general", ~planar), ("near-planar", planar)]:
+            print(f"pooled over seeds {seeds}: {title} ({mask.sum()} scenes)")
+            print_table({m: (list(np.array(e)[mask]), list(np.array(t)[mask])) for m, (e, t) in pooled.items()})
+
+
+def print_table(res):
+    print(f"{'method':20s} {'median err °':>12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'ms/estimate':>12s}")
+    for name, (errs, times) in res.items():
+        auc = pose_auc(errs, [5, 10, 20])
+        print(f"{name:20s} {np.median(errs):12.3f} {auc[0]:7.3f} {auc[1]:7.3f} {auc[2]:7.3f} {1000*np.mean(times):12.2f}")
+
+
+def run_seed(a, seed):
+    rng = np.random.default_rng(seed)
     scenes = [make_scene(rng, planar=(s % 4 == 3)) for s in range(a.scenes)]
     methods = ["openglue-rs batch"] + ([] if a.no_process else ["openglue-rs process"])
     methods += [] if a.rust_only else ["cv2 USAC_MAGSAC", "poselib"]
@@ -172,11 +206,7 @@ def main():
                 Re, te, dt = runs[name]()
                 res[name][0].append(pose_error(R, t, Re, te))
                 res[name][1].append(dt)
-    print(f"{a.scenes} scenes (every 4th near-planar), threshold {a.threshold} px")
-    print(f"{'method':20s} {'median err °':>12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'ms/estimate':>12s}")
-    for name, (errs, times) in res.items():
-        auc = pose_auc(errs, [5, 10, 20])
-        print(f"{name:20s} {np.median(errs):12.3f} {auc[0]:7.3f} {auc[1]:7.3f} {auc[2]:7.3f} {1000*np.mean(times):12.2f}")
+    return res
 
 
 if __name__ == "__main__":
