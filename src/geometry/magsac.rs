@@ -41,7 +41,8 @@
 //! poses, as in COLMAP / ORB-SLAM-style model selection: a homography is fitted by MAGSAC++ to the
 //! inliers of E with the wider tolerance [`PLANAR_THRESHOLD`]` · τ` (parallax moves near-planar
 //! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
-//! its two essential matrices, and each is polished like E (refinement over all correspondences with
+//! its two essential matrices, and — when the plane holds at least [`PLANAR_CONTENDER`] of E's
+//! inliers — each is polished like E (refinement over all correspondences with
 //! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins —
 //! unless the plane explains at least [`PLANAR_DOMINANCE`] of E's inliers: then the scene is planar,
 //! and the *unpolished* plane-induced pose of the twin whose polished version fits better is
@@ -283,6 +284,10 @@ const LUT_N: usize = 8192;
 pub const PLANAR_THRESHOLD: f64 = 3.0;
 /// Iteration budget of that fit (on the inliers of E a plane, when there is one, holds most points).
 pub const PLANAR_ITERATIONS: usize = 50;
+/// The plane's twins compete only when its homography explains at least this fraction of the
+/// essential model's inliers (below it the scene is not near-planar, and polishing the twins costs
+/// time without changing the result: same pooled AUC on the 8 benchmark seeds).
+pub const PLANAR_CONTENDER: f64 = 0.8;
 /// When the plane's homography explains this fraction of the essential model's inliers, the scene is
 /// treated as planar and the plane-induced pose is reported (its 8 constraints per point pair fix the
 /// pose better than the epipolar constraint, which is ill-conditioned on a plane).
@@ -638,11 +643,15 @@ impl Problem<'_> {
     /// The near-planar competition (see the module documentation) for the polished essential model
     /// `e` (MAGSAC++ loss `l`, residuals `res`): each plane-induced pose of [`Problem::planar_essentials`]
     /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among `e` and
-    /// the polished twins wins. When the plane explains at least [`PLANAR_DOMINANCE`] of the inliers of
+    /// the polished twins wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of
+    /// its inliers). When the plane explains at least [`PLANAR_DOMINANCE`] of the inliers of
     /// `e`, the unpolished plane-induced pose of the twin whose polished version fits better is
     /// returned instead. Returns the model and its MAGSAC++ loss.
     fn planar_select(&self, e: Mat3, l: f64, res: &[f64], seed: u64, scratch: &mut Scratch) -> (Mat3, f64) {
         let (twins, plane_fraction) = self.planar_essentials(res, seed);
+        if plane_fraction < PLANAR_CONTENDER {
+            return (e, l);
+        }
         let pl = MagsacLoss::polishing(self.loss.threshold);
         let mut pres = Vec::with_capacity(res.len());
         let mut best = (pl.total_fast(res), e, l);
