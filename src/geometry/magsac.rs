@@ -46,10 +46,11 @@
 //! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins —
 //! unless the plane explains at least [`PLANAR_DOMINANCE`] of E's inliers: then the scene is planar,
 //! and the *unpolished* plane-induced pose of the twin whose polished version fits better is
-//! reported (on a plane the homography's two constraints per point fix the pose; refining the
-//! epipolar constraint, ill-conditioned there, fits the noise — on `scripts/bench_geometry.py`'s
-//! near-planar scenes, 8 seeds × 25, reporting the polished winner instead gives AUC@10 0.44 and
-//! AUC@20 0.54, this rule 0.50 and 0.59).
+//! reported when its polishing loss is within [`PLANAR_SLACK`] of the winner's (on a plane the
+//! homography's two constraints per point fix the pose; refining the epipolar constraint,
+//! ill-conditioned there, fits the noise — on `scripts/bench_geometry.py`'s near-planar scenes,
+//! 8 seeds × 25, reporting the polished winner instead gives AUC@10 0.44 and AUC@20 0.54, this
+//! rule 0.50 and 0.59).
 //!
 //! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
 //! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
@@ -292,6 +293,10 @@ pub const PLANAR_CONTENDER: f64 = 0.8;
 /// treated as planar and the plane-induced pose is reported (its 8 constraints per point pair fix the
 /// pose better than the epipolar constraint, which is ill-conditioned on a plane).
 pub const PLANAR_DOMINANCE: f64 = 0.95;
+/// ... provided its polishing loss is within this fraction of the best polished model's (on the
+/// benchmark's near-planar scenes it is 0.2–5% higher; a scene whose plane pose fits much worse has
+/// structure off the plane that the epipolar fit should use).
+pub const PLANAR_SLACK: f64 = 0.1;
 
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
@@ -646,7 +651,8 @@ impl Problem<'_> {
     /// the polished twins wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of
     /// its inliers). When the plane explains at least [`PLANAR_DOMINANCE`] of the inliers of
     /// `e`, the unpolished plane-induced pose of the twin whose polished version fits better is
-    /// returned instead. Returns the model and its MAGSAC++ loss.
+    /// returned instead, unless its polishing loss exceeds the winner's by more than
+    /// [`PLANAR_SLACK`]. Returns the model and its MAGSAC++ loss.
     fn planar_select(&self, e: Mat3, l: f64, res: &[f64], seed: u64, scratch: &mut Scratch) -> (Mat3, f64) {
         let (twins, plane_fraction) = self.planar_essentials(res, seed);
         if plane_fraction < PLANAR_CONTENDER {
@@ -671,7 +677,11 @@ impl Problem<'_> {
         }
         if twins.len() == 2 && plane_fraction >= PLANAR_DOMINANCE {
             let twin = twins[best_twin.1];
-            return (twin, self.bounded_loss(&twin, f64::INFINITY).unwrap_or(f64::INFINITY));
+            self.residuals(&twin, &mut pres);
+            let raw = pl.total_fast(&pres);
+            if raw <= (1.0 + PLANAR_SLACK) * best.0 {
+                return (twin, self.bounded_loss(&twin, f64::INFINITY).unwrap_or(f64::INFINITY));
+            }
         }
         (best.1, best.2)
     }
