@@ -43,14 +43,10 @@
 //! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
 //! its two essential matrices, and — when the plane holds at least [`PLANAR_CONTENDER`] of E's
 //! inliers — each is polished like E (refinement over all correspondences with
-//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins —
-//! unless the plane explains at least [`PLANAR_DOMINANCE`] of E's inliers: then the scene is planar,
-//! and the *unpolished* plane-induced pose of the twin whose polished version fits better is
-//! reported when its polishing loss is within [`PLANAR_SLACK`] of the winner's (on a plane the
-//! homography's two constraints per point fix the pose; refining the epipolar constraint,
-//! ill-conditioned there, fits the noise — on `scripts/bench_geometry.py`'s near-planar scenes,
-//! 8 seeds × 25, reporting the polished winner instead gives AUC@10 0.44 and AUC@20 0.54, this
-//! rule 0.50 and 0.59).
+//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins.
+//! (Reporting the plane's own, unpolished pose when the plane holds nearly all inliers helped the
+//! benchmark's near-planar scenes but cost accuracy on small-baseline 3D scenes, whose points all fit
+//! the infinite homography within 3τ: not done.)
 //!
 //! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
 //! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
@@ -289,14 +285,6 @@ pub const PLANAR_ITERATIONS: usize = 50;
 /// essential model's inliers (below it the scene is not near-planar, and polishing the twins costs
 /// time without changing the result: same pooled AUC on the 8 benchmark seeds).
 pub const PLANAR_CONTENDER: f64 = 0.8;
-/// When the plane's homography explains this fraction of the essential model's inliers, the scene is
-/// treated as planar and the plane-induced pose is reported (its 8 constraints per point pair fix the
-/// pose better than the epipolar constraint, which is ill-conditioned on a plane).
-pub const PLANAR_DOMINANCE: f64 = 0.95;
-/// ... provided its polishing loss is within this fraction of the best polished model's (on the
-/// benchmark's near-planar scenes it is 0.2–5% higher; a scene whose plane pose fits much worse has
-/// structure off the plane that the epipolar fit should use).
-pub const PLANAR_SLACK: f64 = 0.1;
 
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
@@ -649,10 +637,7 @@ impl Problem<'_> {
     /// `e` (MAGSAC++ loss `l`, residuals `res`): each plane-induced pose of [`Problem::planar_essentials`]
     /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among `e` and
     /// the polished twins wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of
-    /// its inliers). When the plane explains at least [`PLANAR_DOMINANCE`] of the inliers of
-    /// `e`, the unpolished plane-induced pose of the twin whose polished version fits better is
-    /// returned instead, unless its polishing loss exceeds the winner's by more than
-    /// [`PLANAR_SLACK`]. Returns the model and its MAGSAC++ loss.
+    /// its inliers). Returns the model and its MAGSAC++ loss.
     fn planar_select(&self, e: Mat3, l: f64, res: &[f64], seed: u64, scratch: &mut Scratch) -> (Mat3, f64) {
         let (twins, plane_fraction) = self.planar_essentials(res, seed);
         if plane_fraction < PLANAR_CONTENDER {
@@ -661,26 +646,13 @@ impl Problem<'_> {
         let pl = MagsacLoss::polishing(self.loss.threshold);
         let mut pres = Vec::with_capacity(res.len());
         let mut best = (pl.total_fast(res), e, l);
-        // (polishing loss, index) of the better polished twin.
-        let mut best_twin = (f64::INFINITY, 0);
-        for (j, twin) in twins.iter().enumerate() {
+        for twin in &twins {
             self.residuals(twin, &mut pres);
             let (polished, polished_l) = self.polish_essential(twin, f64::INFINITY, &pres.clone(), 50, scratch);
             self.residuals(&polished, &mut pres);
             let c = pl.total_fast(&pres);
-            if c < best_twin.0 {
-                best_twin = (c, j);
-            }
             if c < best.0 {
                 best = (c, polished, polished_l);
-            }
-        }
-        if twins.len() == 2 && plane_fraction >= PLANAR_DOMINANCE {
-            let twin = twins[best_twin.1];
-            self.residuals(&twin, &mut pres);
-            let raw = pl.total_fast(&pres);
-            if raw <= (1.0 + PLANAR_SLACK) * best.0 {
-                return (twin, self.bounded_loss(&twin, f64::INFINITY).unwrap_or(f64::INFINITY));
             }
         }
         (best.1, best.2)
