@@ -4,7 +4,7 @@ cv2.findEssentialMat(USAC_MAGSAC) + cv2.recoverPose and poselib.estimate_relativ
 synthetic scenes generated here (seeded).
 
 Scenes: 640×480 images, focal length 300–1500 px, random rotation (≤ 15°) and translation
-(baseline/depth 0.02–0.3), 3D points in a box or near-planar (depth jitter 1%), 300 matches,
+(baseline/depth 0.02–0.3 by default, `--baseline`), 3D points in a box or near-planar (depth jitter 1%), 300 matches,
 noise 0.3–1.5 px, outliers 10–70% (uniform in image 1). Pose error as OpenGlue/SuperGlue:
 max(rotation error, translation angle error taken as min(a, 180° − a)), degrees; failures = ∞.
 Reports median error, AUC@5/10/20° and the mean wall time per estimate. openglue-rs is run twice
@@ -15,7 +15,7 @@ the interpreter's start but include the Python↔C++ conversion); "openglue-rs p
 binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
 Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0 | --seeds 0-7]
-       [--bin target/release/openglue] [--rust-only] [--no-process]
+       [--baseline LO,HI] [--bin target/release/openglue] [--rust-only] [--no-process]
        (--seed draws other scenes: check settings tuned on seed 0 on another seed; --seeds runs
        several seeds, prints each seed's table and then the pooled one, split into general and
        near-planar scenes)
@@ -40,14 +40,14 @@ def rot(rng, max_deg):
     return R
 
 
-def make_scene(rng, planar):
+def make_scene(rng, planar, baseline=(0.02, 0.3)):
     f = rng.uniform(300, 1500)
     K = np.array([[f, 0, 320], [0, f, 240], [0, 0, 1.0]])
     R = rot(rng, 15)
     n, noise, outl = 300, rng.uniform(0.3, 1.5), rng.uniform(0.1, 0.7)
     depth = rng.uniform(4, 8)
     t = rng.normal(size=3)
-    t = t / np.linalg.norm(t) * depth * rng.uniform(0.02, 0.3)
+    t = t / np.linalg.norm(t) * depth * rng.uniform(*baseline)
     pts = []
     while len(pts) < n:
         u, v = rng.uniform(0, 640), rng.uniform(0, 480)
@@ -155,6 +155,9 @@ def main():
     ap.add_argument("--threshold", type=float, default=2.0, help="pixels, for all three")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", help="several seeds, e.g. 0-7 or 0,3,5: per-seed and pooled tables")
+    ap.add_argument("--baseline", default="0.02,0.3",
+                    help="baseline/depth range LO,HI (default 0.02,0.3; e.g. 0.005,0.03 for small-baseline pairs, "
+                         "whose points nearly fit the infinite homography)")
     ap.add_argument("--rust-only", action="store_true", help="skip cv2 and PoseLib")
     ap.add_argument("--no-process", action="store_true", help="skip the process-per-scene run of openglue-rs")
     a = ap.parse_args()
@@ -190,7 +193,8 @@ def print_table(res):
 
 def run_seed(a, seed):
     rng = np.random.default_rng(seed)
-    scenes = [make_scene(rng, planar=(s % 4 == 3)) for s in range(a.scenes)]
+    baseline = tuple(float(v) for v in a.baseline.split(","))
+    scenes = [make_scene(rng, planar=(s % 4 == 3), baseline=baseline) for s in range(a.scenes)]
     methods = ["openglue-rs batch"] + ([] if a.no_process else ["openglue-rs process"])
     methods += [] if a.rust_only else ["cv2 USAC_MAGSAC", "poselib"]
     res = {m: ([], []) for m in methods}
