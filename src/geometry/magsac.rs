@@ -648,7 +648,9 @@ impl Problem<'_> {
         let mut best = (pl.total_fast(res), e, l);
         for twin in &twins {
             self.residuals(twin, &mut pres);
-            let (polished, polished_l) = self.polish_essential(twin, f64::INFINITY, &pres.clone(), 50, scratch);
+            // The twin's own loss stands when the refinement cannot run (too few inliers).
+            let twin_l = self.bounded_loss(twin, f64::INFINITY).unwrap_or(f64::INFINITY);
+            let (polished, polished_l) = self.polish_essential(twin, twin_l, &pres, 50, scratch);
             self.residuals(&polished, &mut pres);
             let c = pl.total_fast(&pres);
             if c < best.0 {
