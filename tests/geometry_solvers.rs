@@ -137,6 +137,32 @@ proptest! {
         prop_assert!(dist_projective(&hs[0], &linalg::mul(&linalg::mul(&sm, &est[0]), &smi)) < 1e-9);
     }
 
+    /// The normal-equation DLT (used by MAGSAC++'s weighted polishing) solves the same weighted
+    /// least-squares problem as the SVD DLT: on noisy, weighted, well-spread points the two agree
+    /// to 1e-8 (projective distance), and on exact data it reproduces the true H to 1e-9.
+    #[test]
+    fn homography_normal_equations_match_svd_dlt(seed in any::<u64>(), n in 8usize..200, noise in 0.0f64..2.0) {
+        let mut rng = SplitMix64(seed);
+        let mut h = [[0.0; 3]; 3];
+        for (i, row) in h.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
+            }
+        }
+        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let map = |p: &Point| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] };
+        let a: Vec<Point> = (0..n).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
+        let exact: Vec<Point> = a.iter().map(map).collect();
+        let est = solvers::homography_dlt_normal(&a, &exact, None).unwrap();
+        prop_assert_eq!(est.len(), 1);
+        prop_assert!(dist_projective(&est[0], &h) < 1e-9, "exact: {}", dist_projective(&est[0], &h));
+        let noisy: Vec<Point> = exact.iter().map(|p| [p[0] + noise * rng.range(-1.0, 1.0), p[1] + noise * rng.range(-1.0, 1.0)]).collect();
+        let w: Vec<f64> = (0..n).map(|i| if i % 7 == 3 { 0.0 } else { rng.range(0.05, 1.0) }).collect();
+        let svd = solvers::homography_dlt(&a, &noisy, Some(&w)).unwrap();
+        let normal = solvers::homography_dlt_normal(&a, &noisy, Some(&w)).unwrap();
+        prop_assert!(dist_projective(&svd[0], &normal[0]) < 1e-8, "noisy: {}", dist_projective(&svd[0], &normal[0]));
+    }
+
     /// The closed-form 4-point homography reproduces the true H from exact data: the matrix to
     /// 1e-9 (projective distance), the transfer residual of 20 other points below 1e-9 (relative to
     /// the image size), and agrees with the SVD-based DLT.
@@ -334,6 +360,8 @@ fn degenerate_inputs_give_errors_or_no_model() {
     let c: Vec<Point> = (0..4).map(|i| [i as f64, 2.0 * i as f64 + 1.0]).collect();
     let d: Vec<Point> = vec![[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]];
     assert!(solvers::homography_dlt(&c, &d, None).unwrap().is_empty());
+    assert!(solvers::homography_dlt_normal(&p[..4], &p[..4], None).unwrap().is_empty());
+    assert!(solvers::homography_dlt_normal(&c, &d, None).unwrap().is_empty());
     let arr = |v: &[Point]| -> [Point; 4] { std::array::from_fn(|i| v[i]) };
     assert!(solvers::homography_4pt(&arr(&c), &arr(&d)).is_none());
     assert!(solvers::homography_4pt(&arr(&d), &arr(&c)).is_none());

@@ -347,32 +347,34 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
     }
     let original = m;
     let m_norm = m.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-    // Gauss–Jordan on the first 10 columns.
+    // Gauss–Jordan on the first 10 columns, rows addressed through `perm` (no row swaps).
     let amax = m.iter().flat_map(|r| r[..10].iter()).fold(0.0f64, |a, v| a.max(v.abs()));
     if !(amax > 0.0 && amax.is_finite()) {
         return 0;
     }
+    let mut perm: [usize; 10] = std::array::from_fn(|i| i);
     for col in 0..10 {
         let mut p = col;
         for r in col + 1..10 {
-            if m[r][col].abs() > m[p][col].abs() {
+            if m[perm[r]][col].abs() > m[perm[p]][col].abs() {
                 p = r;
             }
         }
-        if !(m[p][col].abs() > 1e-14 * amax) {
+        if !(m[perm[p]][col].abs() > 1e-14 * amax) {
             return 0;
         }
-        m.swap(col, p);
-        let inv = 1.0 / m[col][col];
+        perm.swap(col, p);
+        let pr = perm[col];
+        let inv = 1.0 / m[pr][col];
         // Full-length rows (fixed trip count, unrolled): the pivot row's entries left of `col` are
         // exact zeros, so the extra updates change nothing.
-        for v in m[col].iter_mut() {
+        for v in m[pr].iter_mut() {
             *v *= inv;
         }
-        let pivot = m[col];
+        let pivot = m[pr];
         for (r, row) in m.iter_mut().enumerate() {
             let f = row[col];
-            if r == col || f == 0.0 {
+            if r == pr || f == 0.0 {
                 continue;
             }
             for (v, p) in row.iter_mut().zip(&pivot) {
@@ -383,7 +385,8 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
     // B(z): rows (x²z, x²), (y²z, y²), (xyz, xy); ascending coefficients in z.
     let mut b = [[[0.0f64; 5]; 3]; 3];
     for (r, (ez, e0)) in [(4usize, 5usize), (6, 7), (8, 9)].into_iter().enumerate() {
-        let (te, tf) = (&m[ez], &m[e0]);
+        // Row i of the reduced system (leading monomial i) is m[perm[i]]; columns 10.. are used.
+        let (te, tf) = (&m[perm[ez]], &m[perm[e0]]);
         // x: p_e − z p_f with p = T[12] + T[11] z + T[10] z²
         b[r][0] = [te[12], te[11] - tf[12], te[10] - tf[11], -tf[10], 0.0];
         b[r][1] = [te[15], te[14] - tf[15], te[13] - tf[14], -tf[13], 0.0];

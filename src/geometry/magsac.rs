@@ -387,6 +387,18 @@ impl MagsacLoss {
         self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
     }
 
+    /// [`MagsacLoss::loss_fast_sq`] of `r² = num2 / den` (`den > 0`; otherwise an outlier), without
+    /// the division for the outliers: `r² > τ²` is tested as `num2 > τ² den` (most residuals of a bad
+    /// model, the common case in RANSAC scoring).
+    #[inline]
+    pub fn loss_fast_ratio(&self, num2: f64, den: f64) -> f64 {
+        let t2 = self.threshold * self.threshold;
+        if !(den > 0.0 && num2 <= t2 * den) {
+            return self.outlier_loss;
+        }
+        self.loss_fast_sq(num2 / den)
+    }
+
     /// `Σᵢ ρ(rᵢ)` by [`MagsacLoss::loss_fast`].
     pub fn total_fast(&self, res: &[f64]) -> f64 {
         res.iter().map(|&r| self.loss_fast(r)).sum()
@@ -499,8 +511,7 @@ impl Problem<'_> {
                 let fb1 = f[0][1] * b[0] + f[1][1] * b[1] + f[2][1];
                 let num = b[0] * fa0 + b[1] * fa1 + fa2;
                 let den = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
-                let r2 = if den > 0.0 { num * num / den } else { f64::INFINITY };
-                l += self.loss.loss_fast_sq(r2);
+                l += self.loss.loss_fast_ratio(num * num, den);
                 if l >= bound {
                     return None;
                 }
@@ -689,7 +700,7 @@ impl Problem<'_> {
         let ww: Vec<f64> = idx.iter().map(|&i| w[i]).collect();
         let r = match self.kind {
             ModelKind::Fundamental if idx.len() >= 8 => solvers::fundamental_8pt(&a, &b, Some(&ww)),
-            ModelKind::Homography if idx.len() >= 4 => solvers::homography_dlt(&a, &b, Some(&ww)),
+            ModelKind::Homography if idx.len() >= 4 => solvers::homography_dlt_normal(&a, &b, Some(&ww)),
             _ => return None,
         };
         r.ok().and_then(|v| v.into_iter().next())

@@ -255,6 +255,72 @@ pub fn homography_dlt(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<V
     Ok(linalg::normalize_projective(&h).into_iter().collect())
 }
 
+/// The same weighted least-squares homography as [`homography_dlt`] (the unit `h` minimising
+/// `Σᵢ wᵢ ‖Aᵢ h‖²` over the Hartley-normalised DLT rows `Aᵢ`), from the 9×9 normal matrix
+/// `M = Σᵢ wᵢ AᵢᵀAᵢ` instead of the `2n × 9` system: `h` is the eigenvector of `M`'s smallest
+/// eigenvalue. Accumulating `M` costs 24 multiply-adds per correspondence and the decomposition is
+/// of a fixed 9×9 matrix, against a Householder QR of all `2n` rows — about 3× faster on hundreds of
+/// points (the polishing steps of MAGSAC++). Squaring the system's condition number costs digits
+/// only on ill-conditioned sets; with the normalisation the result agrees with [`homography_dlt`]
+/// to ~1e-10 relative on well-spread points (`tests/geometry_solvers.rs`). Empty when fewer than 4
+/// correspondences carry weight, when the smallest two eigenvalues both vanish (a rank drop), or
+/// when `H` is singular.
+pub fn homography_dlt_normal(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<Vec<Mat3>> {
+    check_input("homography DLT", x0, x1, w, 4)?;
+    let (Some(t0), Some(t1)) = (hartley(x0, w), hartley(x1, w)) else { return Ok(vec![]) };
+    // With ã = (a₀, a₁, 1) the two rows are (0, −ã, b₁ã) and (ã, 0, −b₀ã), so M's 3×3 blocks are
+    // multiples of four accumulated outer products S_c = Σ c ã ãᵀ: M₀₀ = M₁₁ = S_w, M₀₁ = 0,
+    // M₀₂ = −S_{w b₀}, M₁₂ = −S_{w b₁}, M₂₂ = S_{w (b₀² + b₁²)} (24 multiply-adds per point).
+    let mut s = [[0.0f64; 6]; 4];
+    for i in 0..x0.len() {
+        let wi = w.map_or(1.0, |w| w[i]);
+        if wi == 0.0 {
+            continue;
+        }
+        let a = apply(&t0, &x0[i]);
+        let b = apply(&t1, &x1[i]);
+        let outer = [a[0] * a[0], a[0] * a[1], a[0], a[1] * a[1], a[1], 1.0];
+        let c = [wi, wi * b[0], wi * b[1], wi * (b[0] * b[0] + b[1] * b[1])];
+        for (acc, ck) in s.iter_mut().zip(c) {
+            for (v, o) in acc.iter_mut().zip(&outer) {
+                *v += ck * o;
+            }
+        }
+    }
+    let block = |k: usize, sign: f64| -> [[f64; 3]; 3] {
+        let v = &s[k];
+        let full = [[v[0], v[1], v[2]], [v[1], v[3], v[4]], [v[2], v[4], v[5]]];
+        full.map(|row| row.map(|x| sign * x))
+    };
+    let (sw, sb0, sb1, sbb) = (block(0, 1.0), block(1, -1.0), block(2, -1.0), block(3, 1.0));
+    let zero = [[0.0; 3]; 3];
+    let blocks = [[sw, zero, sb0], [zero, sw, sb1], [linalg::transpose(&sb0), linalg::transpose(&sb1), sbb]];
+    let mut m = [[0.0f64; 9]; 9];
+    for (bi, brow) in blocks.iter().enumerate() {
+        for (bj, blk) in brow.iter().enumerate() {
+            for r in 0..3 {
+                for c in 0..3 {
+                    m[3 * bi + r][3 * bj + c] = blk[r][c];
+                }
+            }
+        }
+    }
+    // M is symmetric positive semi-definite: its right singular vectors are its eigenvectors.
+    let (sv, v) = linalg::svd_right(&m, 9)?;
+    // Eigenvalues of M are squared singular values of the system, known to ~1e-16 · λ₀: a second
+    // eigenvalue below 1e-14 λ₀ cannot be told from a rank drop.
+    if sv.len() >= 8 && sv[7] <= 1e-14 * sv[0] {
+        return Ok(vec![]);
+    }
+    let h = linalg::from_row_major(&(0..9).map(|r| v[r][8]).collect::<Vec<_>>());
+    let Some(t1i) = linalg::inverse(&t1) else { return Ok(vec![]) };
+    let h = linalg::mul(&linalg::mul(&t1i, &h), &t0);
+    if linalg::det(&h).abs() <= 1e-14 * linalg::norm(&h).powi(3) {
+        return Ok(vec![]);
+    }
+    Ok(linalg::normalize_projective(&h).into_iter().collect())
+}
+
 /// The homography `H` with `x̃1ᵢ ∼ H x̃0ᵢ` for exactly 4 correspondences (pixels), in closed form
 /// and allocation-free: each image's points are Hartley-normalised (`T0`, `T1`), the projective
 /// basis map `Bₖ = [λ₁ p₁, λ₂ p₂, λ₃ p₃]` with `[p₁ p₂ p₃] λ = p₄` (Cramer's rule) sends the
