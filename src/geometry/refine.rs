@@ -10,12 +10,20 @@
 //! normal equations: with the MAGSAC++ weights `wᵢ = w(|sᵢ|)` (∝ ρ'(s)/s, see
 //! [`super::magsac`]), the step solves `(JᵀWJ + λ diag(JᵀWJ)) δ = −JᵀW s` with the analytic
 //! Jacobian `J = ∂s/∂(ω, δ)`; a step is accepted only when it lowers the cost (so the cost never
-//! increases), λ is divided by 10 on success and multiplied by 10 on failure.
+//! increases), λ is divided by 10 on success and multiplied by 10 on failure; it stops when a step
+//! lowers the cost by less than [`CONVERGED`] (relative), when no step does, or after the given
+//! number of accepted steps.
 
 use super::linalg::{self, Mat3};
 use super::magsac::MagsacLoss;
 use super::pose;
 use super::solvers::Point;
+
+/// Relative cost decrease below which an accepted step ends the refinement. Later steps of the
+/// re-weighted problem keep shaving off ever smaller amounts (at 1e-10 the local optimisation used all
+/// of its 12 steps in 261 of 287 calls) without moving the pose measurably: at 1e-6 the poses of
+/// `scripts/bench_geometry.py`'s 800 scenes keep their AUC to 0.001, for ~5% less time.
+const CONVERGED: f64 = 1e-6;
 
 /// Outcome of [`refine_essential`].
 #[derive(Debug, Clone, Copy)]
@@ -223,7 +231,7 @@ pub fn refine_essential(
             let tn = [nt[0] / nn, nt[1] / nn, nt[2] / nn];
             let c = px.cost(&rn, &tn, loss);
             if c < cost {
-                let small = cost - c <= 1e-10 * cost;
+                let small = cost - c <= CONVERGED * cost;
                 (r, t, cost) = (rn, tn, c);
                 accepted += 1;
                 lambda = (lambda * 0.1).max(1e-10);
