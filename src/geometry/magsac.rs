@@ -472,6 +472,9 @@ struct Problem<'a> {
     /// Calibrated coordinates for E, else the pixels.
     c0: Vec<Point>,
     c1: Vec<Point>,
+    /// The pixel coordinates again, one array per coordinate (`[x0, y0, x1, y1]`), for the
+    /// blockwise scoring loop of [`Problem::bounded_loss`].
+    soa: [Vec<f64>; 4],
     loss: MagsacLoss,
     k0: Mat3,
     k0i: Mat3,
@@ -501,20 +504,37 @@ impl Problem<'_> {
         let pm = self.pixel_model(m);
         let mut l = 0.0;
         if self.kind != ModelKind::Homography {
-            // The squared Sampson distance, without the square root.
+            // The squared Sampson distance (without the square root) in blocks of `BLOCK` points: the
+            // residuals of a block are computed branch-free (vectorisable), then summed in order with
+            // one bound check per block. The losses are ≥ 0, so checking per block exits exactly
+            // when checking per point would (a few points later) and the sum is the same.
+            const BLOCK: usize = 8;
             let f = &pm;
-            for (a, b) in self.px0.iter().zip(self.px1) {
-                let fa0 = f[0][0] * a[0] + f[0][1] * a[1] + f[0][2];
-                let fa1 = f[1][0] * a[0] + f[1][1] * a[1] + f[1][2];
-                let fa2 = f[2][0] * a[0] + f[2][1] * a[1] + f[2][2];
-                let fb0 = f[0][0] * b[0] + f[1][0] * b[1] + f[2][0];
-                let fb1 = f[0][1] * b[0] + f[1][1] * b[1] + f[2][1];
-                let num = b[0] * fa0 + b[1] * fa1 + fa2;
-                let den = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
-                l += self.loss.loss_fast_ratio(num * num, den);
+            let [x0, y0, x1, y1] = &self.soa;
+            let n = x0.len();
+            let (mut num2, mut den) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+            let mut start = 0;
+            while start < n {
+                let len = BLOCK.min(n - start);
+                let (ax, ay, bx, by) =
+                    (&x0[start..start + len], &y0[start..start + len], &x1[start..start + len], &y1[start..start + len]);
+                for j in 0..len {
+                    let fa0 = f[0][0] * ax[j] + f[0][1] * ay[j] + f[0][2];
+                    let fa1 = f[1][0] * ax[j] + f[1][1] * ay[j] + f[1][2];
+                    let fa2 = f[2][0] * ax[j] + f[2][1] * ay[j] + f[2][2];
+                    let fb0 = f[0][0] * bx[j] + f[1][0] * by[j] + f[2][0];
+                    let fb1 = f[0][1] * bx[j] + f[1][1] * by[j] + f[2][1];
+                    let num = bx[j] * fa0 + by[j] * fa1 + fa2;
+                    num2[j] = num * num;
+                    den[j] = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
+                }
+                for j in 0..len {
+                    l += self.loss.loss_fast_ratio(num2[j], den[j]);
+                }
                 if l >= bound {
                     return None;
                 }
+                start += len;
             }
             return Some(l);
         }
@@ -794,7 +814,13 @@ pub fn estimate(
     } else {
         (x0.to_vec(), x1.to_vec())
     };
-    let prob = Problem { kind, px0: x0, px1: x1, c0, c1, loss: MagsacLoss::new(cfg.threshold), k0, k0i, k1i };
+    let soa = [
+        x0.iter().map(|p| p[0]).collect(),
+        x0.iter().map(|p| p[1]).collect(),
+        x1.iter().map(|p| p[0]).collect(),
+        x1.iter().map(|p| p[1]).collect(),
+    ];
+    let prob = Problem { kind, px0: x0, px1: x1, c0, c1, soa, loss: MagsacLoss::new(cfg.threshold), k0, k0i, k1i };
     let n = x0.len();
     let mut sampler = match &cfg.prosac_confidence {
         Some(c) => Sampler::prosac(c, m, cfg.seed),

@@ -90,6 +90,7 @@ fn eval_d2(c: &[f64], z: f64) -> (f64, f64, f64, f64) {
 /// shrinking bracket, bisection where Newton's does too. Stops at a step below 1e-15 relative or
 /// when `|p(x)|` is within Horner's rounding error bound `4 d ε Σ|c_i||x|^i` (an ill-conditioned
 /// root cannot be located better; iterating on would chase rounding noise).
+#[inline]
 fn bracketed_root_laguerre(c: &[f64], mut lo: f64, mut hi: f64, flo: f64) -> f64 {
     if flo > 0.0 {
         std::mem::swap(&mut lo, &mut hi);
@@ -321,21 +322,34 @@ impl Sturm {
         Some(s)
     }
 
-    /// `(number of sign changes of the sequence at x, p(x))`.
+    /// `(number of sign changes of the sequence at x, p(x))`, for the sequence of degree `D`
+    /// (`D == self.d`; a constant, so every member's Horner loop has a fixed length and the eleven
+    /// evaluations of the usual degree-10 case interleave).
     #[inline]
-    fn variations(&self, x: f64) -> (u32, f64) {
-        let d = self.d;
-        let v0 = eval(&self.s[0][..=d], x);
+    fn variations<const D: usize>(&self, x: f64) -> (u32, f64) {
+        let v0 = eval(&self.s[0][..=D], x);
         let mut last = v0;
         let mut count = 0u32;
-        for k in 1..=d {
-            let v = eval(&self.s[k][..=(d - k)], x);
+        for k in 1..=D {
+            let v = eval(&self.s[k][..=(D - k)], x);
             if v != 0.0 {
                 count += u32::from(last != 0.0 && (last < 0.0) != (v < 0.0));
                 last = v;
             }
         }
         (count, v0)
+    }
+
+    /// Sign changes of the sequence at `+∞` (`negative` false) or `−∞`: of the leading
+    /// coefficients, each of modulus 1, times `(−1)^deg` at `−∞`. Sturm's count only changes at roots
+    /// of `p`, so these equal the counts at the root bound, without evaluating the sequence there.
+    fn variations_at_infinity(&self, negative: bool) -> u32 {
+        let d = self.d;
+        let sign = |k: usize| {
+            let lead = self.s[k][d - k];
+            if negative && (d - k) % 2 == 1 { -lead } else { lead }
+        };
+        (1..=d).map(|k| u32::from((sign(k - 1) < 0.0) != (sign(k) < 0.0))).sum()
     }
 }
 
@@ -404,18 +418,35 @@ fn sturm_unsorted(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
         out[n] = 0.0;
         n += 1;
     }
+    // One instance per degree: the fixed lengths let the compiler unroll every polynomial loop.
+    n + match d {
+        2 => isolate::<2>(&st, bound, &mut out[n..]),
+        3 => isolate::<3>(&st, bound, &mut out[n..]),
+        4 => isolate::<4>(&st, bound, &mut out[n..]),
+        5 => isolate::<5>(&st, bound, &mut out[n..]),
+        6 => isolate::<6>(&st, bound, &mut out[n..]),
+        7 => isolate::<7>(&st, bound, &mut out[n..]),
+        8 => isolate::<8>(&st, bound, &mut out[n..]),
+        9 => isolate::<9>(&st, bound, &mut out[n..]),
+        _ => isolate::<10>(&st, bound, &mut out[n..]),
+    }
+}
+
+/// The real roots of the Sturm sequence `st` of degree `D` inside `(−bound, bound)` (which holds
+/// them all) into `out`, increasing; returns their number.
+fn isolate<const D: usize>(st: &Sturm, bound: f64, out: &mut [f64]) -> usize {
+    debug_assert_eq!(st.d, D);
+    let p = &st.s[0][..=D];
     // Depth-first bisection; an interval is (lo, hi, V(lo), V(hi), p(lo), p(hi), depth).
-    let (vlo, plo) = st.variations(-bound);
-    let (vhi, phi) = st.variations(bound);
+    let (vlo, vhi) = (st.variations_at_infinity(true), st.variations_at_infinity(false));
     let mut stack = [(0.0f64, 0.0f64, 0u32, 0u32, 0.0f64, 0.0f64, 0u32); 64];
     let mut top = 0usize;
     if vlo > vhi {
-        stack[0] = (-bound, bound, vlo, vhi, plo, phi, 0);
+        stack[0] = (-bound, bound, vlo, vhi, eval(p, -bound), eval(p, bound), 0);
         top = 1;
     }
-    let p = &st.s[0][..=d];
     // Roots are emitted in decreasing order (upper half first is pushed last); reversed at the end.
-    let start = n;
+    let mut n = 0usize;
     while top > 0 {
         top -= 1;
         let (lo, hi, vl, vh, fl, fh, depth) = stack[top];
@@ -436,7 +467,7 @@ fn sturm_unsorted(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
             n += 1;
             continue;
         }
-        let (vm, fm) = st.variations(mid);
+        let (vm, fm) = st.variations::<D>(mid);
         // Lower half pushed first, so the upper one is processed first.
         if vl > vm && top < stack.len() {
             stack[top] = (lo, mid, vl, vm, fl, fm, depth + 1);
@@ -450,7 +481,7 @@ fn sturm_unsorted(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
             break;
         }
     }
-    out[start..n].reverse();
+    out[..n].reverse();
     n
 }
 
