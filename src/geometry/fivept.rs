@@ -5,7 +5,8 @@
 //! 2. `det E = 0` and `2 E Eᵀ E − tr(E Eᵀ) E = 0` are 10 cubic equations over the 20 monomials of
 //!    degree ≤ 3 in (x, y, z), ordered
 //!    `x³, y³, x²y, xy², x²z, x², y²z, y², xyz, xy | xz², xz, x, yz², yz, y, z³, z², z, 1`.
-//! 3. Gauss–Jordan elimination (partial pivoting) of the first 10 columns. Rows 4–9 then read
+//! 3. Elimination (partial pivoting) of the first 10 columns, reduced to the identity on rows 4–9
+//!    (which is all step 4 needs). Rows 4–9 then read
 //!    `m + x p(z) + y q(z) + s(z) = 0` for the leading monomials `x²z, x², y²z, y², xyz, xy`;
 //!    subtracting z times the row of `x²` from that of `x²z` (and likewise for y², xy) leaves three
 //!    equations linear in `(x, y, 1)` with coefficients polynomial in z: `B(z) [x, y, 1]ᵀ = 0`,
@@ -347,7 +348,10 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
     }
     let original = m;
     let m_norm = m.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-    // Gauss–Jordan on the first 10 columns, rows addressed through `perm` (no row swaps).
+    // Elimination of the first 10 columns (partial pivoting, rows addressed through `perm`, no row
+    // swaps): forward elimination below each pivot, then back-substitution among the last six
+    // pivot rows only — those are the rows B(z) reads, and in the upper-triangular system they
+    // depend on no earlier row. About 2/3 of the work of a full Gauss–Jordan.
     let amax = m.iter().flat_map(|r| r[..10].iter()).fold(0.0f64, |a, v| a.max(v.abs()));
     if !(amax > 0.0 && amax.is_finite()) {
         return 0;
@@ -372,12 +376,24 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
             *v *= inv;
         }
         let pivot = m[pr];
-        for (r, row) in m.iter_mut().enumerate() {
-            let f = row[col];
-            if r == pr || f == 0.0 {
+        for &r in &perm[col + 1..] {
+            let f = m[r][col];
+            if f == 0.0 {
                 continue;
             }
-            for (v, p) in row.iter_mut().zip(&pivot) {
+            for (v, p) in m[r].iter_mut().zip(&pivot) {
+                *v -= f * p;
+            }
+        }
+    }
+    for col in (5..10).rev() {
+        let pivot = m[perm[col]];
+        for &r in &perm[4..col] {
+            let f = m[r][col];
+            if f == 0.0 {
+                continue;
+            }
+            for (v, p) in m[r].iter_mut().zip(&pivot) {
                 *v -= f * p;
             }
         }

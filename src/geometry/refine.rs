@@ -77,9 +77,16 @@ impl Pixels<'_> {
         let f = self.f_of(&pose::essential_from_rt(r, t));
         let mut c = 0.0;
         for &i in self.idx {
-            let (_, _, num, den) = sampson_terms(&f, &self.x0[i], &self.x1[i]);
-            let s = if den > 0.0 { (num / den).abs() } else { f64::INFINITY };
-            c += loss.loss_fast(if s.is_nan() { f64::INFINITY } else { s });
+            // ρ from the squared distance: no square root, and no division for outliers.
+            let (a, b) = (&self.x0[i], &self.x1[i]);
+            let l = [
+                f[0][0] * a[0] + f[0][1] * a[1] + f[0][2],
+                f[1][0] * a[0] + f[1][1] * a[1] + f[1][2],
+                f[2][0] * a[0] + f[2][1] * a[1] + f[2][2],
+            ];
+            let m = [f[0][0] * b[0] + f[1][0] * b[1] + f[2][0], f[0][1] * b[0] + f[1][1] * b[1] + f[2][1]];
+            let num = b[0] * l[0] + b[1] * l[1] + l[2];
+            c += loss.loss_fast_ratio(num * num, l[0] * l[0] + l[1] * l[1] + m[0] * m[0] + m[1] * m[1]);
         }
         c
     }
