@@ -163,6 +163,38 @@ proptest! {
         prop_assert!(dist_projective(&svd[0], &normal[0]) < 1e-8, "noisy: {}", dist_projective(&svd[0], &normal[0]));
     }
 
+    /// Cyclic Jacobi on a random symmetric 9×9 matrix: `A v_k = λ_k v_k` to 1e-12 (relative to ‖A‖),
+    /// orthonormal eigenvectors, eigenvalues increasing and summing to the trace.
+    #[test]
+    fn symmetric_eigen_decomposes(seed in any::<u64>()) {
+        let mut rng = SplitMix64(seed);
+        let mut a = [[0.0f64; 9]; 9];
+        for p in 0..9 {
+            for q in p..9 {
+                a[p][q] = rng.range(-1.0, 1.0);
+                a[q][p] = a[p][q];
+            }
+        }
+        let (vals, vecs) = linalg::sym_eigen(&a);
+        let norm = a.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
+        for k in 0..9 {
+            for r in 0..9 {
+                let av: f64 = (0..9).map(|c| a[r][c] * vecs[c][k]).sum();
+                prop_assert!((av - vals[k] * vecs[r][k]).abs() < 1e-12 * norm);
+            }
+            for l in 0..9 {
+                let d: f64 = (0..9).map(|r| vecs[r][k] * vecs[r][l]).sum();
+                let expect = if k == l { 1.0 } else { 0.0 };
+                prop_assert!((d - expect).abs() < 1e-12);
+            }
+            if k > 0 {
+                prop_assert!(vals[k] >= vals[k - 1]);
+            }
+        }
+        let trace: f64 = (0..9).map(|i| a[i][i]).sum();
+        prop_assert!((vals.iter().sum::<f64>() - trace).abs() < 1e-12 * norm);
+    }
+
     /// The closed-form 4-point homography reproduces the true H from exact data: the matrix to
     /// 1e-9 (projective distance), the transfer residual of 20 other points below 1e-9 (relative to
     /// the image size), and agrees with the SVD-based DLT.

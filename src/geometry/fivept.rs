@@ -139,9 +139,11 @@ pub fn null_space_5x9(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
         v[k..].copy_from_slice(&cols[k][k..]);
         v[k] -= alpha;
         let n2: f64 = v[k..].iter().map(|x| x * x).sum();
+        // Full-length loops (fixed trip count, unrolled): `v` is exactly zero above `k`, so the
+        // extra terms add exact zeros and leave the entries unchanged.
         for j in k + 1..5 {
-            let d: f64 = (k..9).map(|i| v[i] * cols[j][i]).sum::<f64>() * 2.0 / n2;
-            for i in k..9 {
+            let d: f64 = (0..9).map(|i| v[i] * cols[j][i]).sum::<f64>() * 2.0 / n2;
+            for i in 0..9 {
                 cols[j][i] -= d * v[i];
             }
         }
@@ -153,8 +155,8 @@ pub fn null_space_5x9(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
         o[5 + j] = 1.0;
         for k in (0..5).rev() {
             let v = &vs[k];
-            let d: f64 = (k..9).map(|i| v[i] * o[i]).sum::<f64>() * 2.0 / vn[k];
-            for i in k..9 {
+            let d: f64 = (0..9).map(|i| v[i] * o[i]).sum::<f64>() * 2.0 / vn[k];
+            for i in 0..9 {
                 o[i] -= d * v[i];
             }
         }

@@ -205,3 +205,64 @@ pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>
     }
     b.iter().flatten().all(|v| v.is_finite()).then_some(b)
 }
+
+/// Eigen-decomposition of a symmetric `N × N` matrix by cyclic Jacobi rotations (allocation-free;
+/// for the small fixed-size normal matrices of the least-squares fits, where a general SVD's setup
+/// costs more than the arithmetic). Returns the eigenvalues in increasing order and the matrix whose
+/// column `k` is the unit eigenvector of eigenvalue `k`. Sweeps stop when the off-diagonal part is
+/// below `1e-15` of the Frobenius norm (at most 30 sweeps; cyclic Jacobi converges quadratically,
+/// 9×9 matrices take 6–8).
+pub fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N]) {
+    let mut a = *a;
+    let mut v = [[0.0f64; N]; N];
+    for (i, row) in v.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    let total: f64 = a.iter().flatten().map(|x| x * x).sum();
+    for _ in 0..30 {
+        let off: f64 = (0..N).flat_map(|p| (0..N).filter(move |&q| q != p).map(move |q| (p, q))).map(|(p, q)| a[p][q] * a[p][q]).sum();
+        if !(off > 1e-30 * total) {
+            break;
+        }
+        for p in 0..N {
+            for q in p + 1..N {
+                let apq = a[p][q];
+                if apq == 0.0 {
+                    continue;
+                }
+                // The rotation that zeroes a[p][q]: tan θ = t, the smaller root of
+                // t² + 2ζt − 1 = 0 with ζ = (a_qq − a_pp) / (2 a_pq).
+                let zeta = (a[q][q] - a[p][p]) / (2.0 * apq);
+                let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
+                let t = if zeta == 0.0 { 1.0 } else { t };
+                let c = 1.0 / (1.0 + t * t).sqrt();
+                let s = t * c;
+                for k in 0..N {
+                    let (akp, akq) = (a[k][p], a[k][q]);
+                    a[k][p] = c * akp - s * akq;
+                    a[k][q] = s * akp + c * akq;
+                }
+                for k in 0..N {
+                    let (apk, aqk) = (a[p][k], a[q][k]);
+                    a[p][k] = c * apk - s * aqk;
+                    a[q][k] = s * apk + c * aqk;
+                }
+                for row in v.iter_mut() {
+                    let (vkp, vkq) = (row[p], row[q]);
+                    row[p] = c * vkp - s * vkq;
+                    row[q] = s * vkp + c * vkq;
+                }
+            }
+        }
+    }
+    let mut order: [usize; N] = std::array::from_fn(|i| i);
+    order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
+    let vals = order.map(|i| a[i][i]);
+    let mut vecs = [[0.0f64; N]; N];
+    for (k, &i) in order.iter().enumerate() {
+        for r in 0..N {
+            vecs[r][k] = v[r][i];
+        }
+    }
+    (vals, vecs)
+}

@@ -258,9 +258,9 @@ pub fn homography_dlt(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<V
 /// The same weighted least-squares homography as [`homography_dlt`] (the unit `h` minimising
 /// `Σᵢ wᵢ ‖Aᵢ h‖²` over the Hartley-normalised DLT rows `Aᵢ`), from the 9×9 normal matrix
 /// `M = Σᵢ wᵢ AᵢᵀAᵢ` instead of the `2n × 9` system: `h` is the eigenvector of `M`'s smallest
-/// eigenvalue. Accumulating `M` costs 24 multiply-adds per correspondence and the decomposition is
-/// of a fixed 9×9 matrix, against a Householder QR of all `2n` rows — about 3× faster on hundreds of
-/// points (the polishing steps of MAGSAC++). Squaring the system's condition number costs digits
+/// eigenvalue. Accumulating `M` costs 24 multiply-adds per correspondence and the decomposition
+/// (cyclic Jacobi, [`linalg::sym_eigen`]) is of a fixed 9×9 matrix, against a Householder QR of all
+/// `2n` rows: several times faster on hundreds of points (the polishing steps of MAGSAC++). Squaring the system's condition number costs digits
 /// only on ill-conditioned sets; with the normalisation the result agrees with [`homography_dlt`]
 /// to ~1e-10 relative on well-spread points (`tests/geometry_solvers.rs`). Empty when fewer than 4
 /// correspondences carry weight, when the smallest two eigenvalues both vanish (a rank drop), or
@@ -305,14 +305,16 @@ pub fn homography_dlt_normal(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> R
             }
         }
     }
-    // M is symmetric positive semi-definite: its right singular vectors are its eigenvectors.
-    let (sv, v) = linalg::svd_right(&m, 9)?;
-    // Eigenvalues of M are squared singular values of the system, known to ~1e-16 · λ₀: a second
-    // eigenvalue below 1e-14 λ₀ cannot be told from a rank drop.
-    if sv.len() >= 8 && sv[7] <= 1e-14 * sv[0] {
+    if !m.iter().flatten().all(|v| v.is_finite()) {
         return Ok(vec![]);
     }
-    let h = linalg::from_row_major(&(0..9).map(|r| v[r][8]).collect::<Vec<_>>());
+    let (vals, vecs) = linalg::sym_eigen(&m);
+    // Eigenvalues of M are squared singular values of the system, known to ~1e-16 · λ_max: a second
+    // eigenvalue below 1e-14 λ_max cannot be told from a rank drop.
+    if vals[1] <= 1e-14 * vals[8] {
+        return Ok(vec![]);
+    }
+    let h = linalg::from_row_major(&(0..9).map(|r| vecs[r][0]).collect::<Vec<_>>());
     let Some(t1i) = linalg::inverse(&t1) else { return Ok(vec![]) };
     let h = linalg::mul(&linalg::mul(&t1i, &h), &t0);
     if linalg::det(&h).abs() <= 1e-14 * linalg::norm(&h).powi(3) {
