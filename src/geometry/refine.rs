@@ -176,14 +176,16 @@ pub fn refine_essential(
             if !(d > 0.0) {
                 continue;
             }
-            let s = c / d;
+            // One division per point (the nine entries below divide by d too).
+            let inv_d = 1.0 / d;
+            let s = c * inv_d;
             let w = loss.weight_fast(s.abs());
             if w <= 0.0 {
                 continue;
             }
             // ∂s/∂F_ab = (x1_a x0_b − s/d (l_a x0_b [a<2] + x1_a m_b [b<2])) / d
             let (xa, xb) = ([a[0], a[1], 1.0], [b[0], b[1], 1.0]);
-            let sd = s / d;
+            let sd = s * inv_d;
             let mut gf = [[0.0f64; 3]; 3];
             for p in 0..3 {
                 for q in 0..3 {
@@ -194,7 +196,7 @@ pub fn refine_essential(
                     if q < 2 {
                         v -= sd * xb[p] * m[q];
                     }
-                    gf[p][q] = v / d;
+                    gf[p][q] = v * inv_d;
                 }
             }
             let mut j = [0.0f64; 5];
