@@ -432,6 +432,23 @@ fn sturm_unsorted(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
     }
 }
 
+/// Where [`isolate`] splits `(lo, hi)`: the midpoint, except for an interval on one side of zero
+/// spanning more than a factor 4 beyond `|z| = 1/4`, which is split at the geometric mean of its
+/// ends (the inner end raised to 1/4). The root bound is a power of two often far above the roots,
+/// which mostly lie within a few units of zero; halving from it would spend one step per factor 2
+/// of the bound, geometric splitting one per factor 2 of its logarithm.
+#[inline]
+fn split_point(lo: f64, hi: f64) -> f64 {
+    const INNER: f64 = 0.25;
+    if lo >= 0.0 && hi > 4.0 * lo.max(INNER) {
+        (lo.max(INNER) * hi).sqrt()
+    } else if hi <= 0.0 && lo < 4.0 * hi.min(-INNER) {
+        -(hi.min(-INNER) * lo).sqrt()
+    } else {
+        0.5 * (lo + hi)
+    }
+}
+
 /// The real roots of the Sturm sequence `st` of degree `D` inside `(−bound, bound)` (which holds
 /// them all) into `out`, increasing; returns their number.
 fn isolate<const D: usize>(st: &Sturm, bound: f64, out: &mut [f64]) -> usize {
@@ -461,7 +478,7 @@ fn isolate<const D: usize>(st: &Sturm, bound: f64, out: &mut [f64]) -> usize {
             }
             continue;
         }
-        let mid = 0.5 * (lo + hi);
+        let mid = split_point(lo, hi);
         if depth >= 60 || mid <= lo || mid >= hi {
             out[n] = mid;
             n += 1;
