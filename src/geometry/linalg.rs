@@ -220,7 +220,10 @@ pub fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N])
     }
     let total: f64 = a.iter().flatten().map(|x| x * x).sum();
     for _ in 0..30 {
-        let off: f64 = (0..N).flat_map(|p| (0..N).filter(move |&q| q != p).map(move |q| (p, q))).map(|(p, q)| a[p][q] * a[p][q]).sum();
+        let off: f64 = (0..N)
+            .flat_map(|p| (0..N).filter(move |&q| q != p).map(move |q| (p, q)))
+            .map(|(p, q)| a[p][q] * a[p][q])
+            .sum();
         if !(off > 1e-30 * total) {
             break;
         }

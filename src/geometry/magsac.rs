@@ -516,8 +516,12 @@ impl Problem<'_> {
             let mut start = 0;
             while start < n {
                 let len = BLOCK.min(n - start);
-                let (ax, ay, bx, by) =
-                    (&x0[start..start + len], &y0[start..start + len], &x1[start..start + len], &y1[start..start + len]);
+                let (ax, ay, bx, by) = (
+                    &x0[start..start + len],
+                    &y0[start..start + len],
+                    &x1[start..start + len],
+                    &y1[start..start + len],
+                );
                 for j in 0..len {
                     let fa0 = f[0][0] * ax[j] + f[0][1] * ay[j] + f[0][2];
                     let fa1 = f[1][0] * ax[j] + f[1][1] * ay[j] + f[1][2];

@@ -347,7 +347,11 @@ impl Sturm {
         let d = self.d;
         let sign = |k: usize| {
             let lead = self.s[k][d - k];
-            if negative && (d - k) % 2 == 1 { -lead } else { lead }
+            if negative && (d - k) % 2 == 1 {
+                -lead
+            } else {
+                lead
+            }
         };
         (1..=d).map(|k| u32::from((sign(k - 1) < 0.0) != (sign(k) < 0.0))).sum()
     }
