@@ -15,7 +15,9 @@ the interpreter's start but include the Python↔C++ conversion); "openglue-rs p
 binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
 Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0 | --seeds 0-7]
-       [--baseline LO,HI] [--bin target/release/openglue] [--rust-only] [--no-process]
+       [--baseline LO,HI] [--bin target/release/openglue] [--rust-only] [--no-process] [--reps N]
+       (--reps N: every method runs N times, interleaved, and each scene's time is its fastest run —
+       less sensitive to a shared machine; the errors are those of the first run)
        (--seed draws other scenes: check settings tuned on seed 0 on another seed; --seeds runs
        several seeds, prints each seed's table and then the pooled one, split into general and
        near-planar scenes)
@@ -159,6 +161,8 @@ def main():
                     help="baseline/depth range LO,HI (default 0.02,0.3; e.g. 0.005,0.03 for small-baseline pairs, "
                          "whose points nearly fit the infinite homography)")
     ap.add_argument("--rust-only", action="store_true", help="skip cv2 and PoseLib")
+    ap.add_argument("--reps", type=int, default=1,
+                    help="run every method this many times; times are per-scene minima (errors: first run)")
     ap.add_argument("--no-process", action="store_true", help="skip the process-per-scene run of openglue-rs")
     a = ap.parse_args()
     if a.seeds:
@@ -197,20 +201,26 @@ def run_seed(a, seed):
     scenes = [make_scene(rng, planar=(s % 4 == 3), baseline=baseline) for s in range(a.scenes)]
     methods = ["openglue-rs batch"] + ([] if a.no_process else ["openglue-rs process"])
     methods += [] if a.rust_only else ["cv2 USAC_MAGSAC", "poselib"]
-    res = {m: ([], []) for m in methods}
+    # Errors from the first repetition; times: per scene the minimum over the repetitions (the
+    # machine is shared, and the minimum is the least disturbed run of each method).
+    errs = {m: [] for m in methods}
+    times = {m: np.full(len(scenes), np.inf) for m in methods}
     with tempfile.TemporaryDirectory() as tmp:
-        for (K, R, t, _), (Re, te, dt) in zip(scenes, run_rust_batch(a.bin, scenes, a.threshold, tmp)):
-            res["openglue-rs batch"][0].append(pose_error(R, t, Re, te))
-            res["openglue-rs batch"][1].append(dt)
-        for s, (K, R, t, pts) in enumerate(scenes):
-            runs = {"openglue-rs process": lambda: run_rust(a.bin, K, pts, a.threshold, tmp, s),
-                    "cv2 USAC_MAGSAC": lambda: run_cv2(K, pts, a.threshold),
-                    "poselib": lambda: run_poselib(K, pts, a.threshold)}
-            for name in methods[1:]:
-                Re, te, dt = runs[name]()
-                res[name][0].append(pose_error(R, t, Re, te))
-                res[name][1].append(dt)
-    return res
+        for rep in range(a.reps):
+            for s, ((K, R, t, _), (Re, te, dt)) in enumerate(zip(scenes, run_rust_batch(a.bin, scenes, a.threshold, tmp))):
+                if rep == 0:
+                    errs["openglue-rs batch"].append(pose_error(R, t, Re, te))
+                times["openglue-rs batch"][s] = min(times["openglue-rs batch"][s], dt)
+            for s, (K, R, t, pts) in enumerate(scenes):
+                runs = {"openglue-rs process": lambda: run_rust(a.bin, K, pts, a.threshold, tmp, s),
+                        "cv2 USAC_MAGSAC": lambda: run_cv2(K, pts, a.threshold),
+                        "poselib": lambda: run_poselib(K, pts, a.threshold)}
+                for name in methods[1:]:
+                    Re, te, dt = runs[name]()
+                    if rep == 0:
+                        errs[name].append(pose_error(R, t, Re, te))
+                    times[name][s] = min(times[name][s], dt)
+    return {m: (errs[m], list(times[m])) for m in methods}
 
 
 if __name__ == "__main__":
