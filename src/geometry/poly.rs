@@ -381,7 +381,8 @@ fn root_bound_pow2(p: &[f64], d: usize) -> f64 {
 }
 
 /// Real roots of `p` (ascending coefficients `c`, `c.len() ≤ MAX_DEGREE + 1`) by a Sturm sequence:
-/// the roots are isolated by bisection on sign-variation counts inside Fujiwara's bound, then found
+/// the roots are isolated by bisection on sign-variation counts inside Fujiwara's bound (geometric
+/// splits on wide one-signed intervals, [`split_point`]), then found
 /// by safeguarded Laguerre iteration on each isolating interval where `p` changes sign.
 /// A multiple root, or a cluster the bisection cannot separate within 60 halvings, is reported once
 /// (a root of even multiplicity, without a sign change, is not reported). Falls back to
