@@ -41,6 +41,21 @@ fn dist_projective(a: &Mat3, b: &Mat3) -> f64 {
     d.min(s).sqrt()
 }
 
+/// A random homography near the identity (±0.3 per entry, a mild projective part, ±50 px shift).
+fn random_homography(rng: &mut SplitMix64) -> Mat3 {
+    let mut h = [[0.0; 3]; 3];
+    for (i, row) in h.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
+        }
+    }
+    h[2][0] *= 1e-3;
+    h[2][1] *= 1e-3;
+    h[0][2] = rng.range(-50.0, 50.0);
+    h[1][2] = rng.range(-50.0, 50.0);
+    h
+}
+
 /// Distance of the solution nearest to `truth` ([`dist_projective`]; infinite for none, NaN-safe:
 /// a NaN distance never counts as near).
 fn nearest(sols: &[Mat3], truth: &Mat3) -> f64 {
@@ -113,13 +128,7 @@ proptest! {
     #[test]
     fn homography_recovers_h_and_is_scale_invariant(seed in any::<u64>(), s in 0.1f64..10.0, n in 4usize..30) {
         let mut rng = SplitMix64(seed);
-        let mut h = [[0.0; 3]; 3];
-        for (i, row) in h.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
-            }
-        }
-        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let h = random_homography(&mut rng);
         let a: Vec<Point> = (0..n).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
         let b: Vec<Point> = a.iter().map(|p| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] }).collect();
         let est = solvers::homography_dlt(&a, &b, None).unwrap();
@@ -143,13 +152,7 @@ proptest! {
     #[test]
     fn homography_normal_equations_match_svd_dlt(seed in any::<u64>(), n in 8usize..200, noise in 0.0f64..2.0) {
         let mut rng = SplitMix64(seed);
-        let mut h = [[0.0; 3]; 3];
-        for (i, row) in h.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
-            }
-        }
-        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let h = random_homography(&mut rng);
         let map = |p: &Point| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] };
         let a: Vec<Point> = (0..n).map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]).collect();
         let exact: Vec<Point> = a.iter().map(map).collect();
@@ -201,13 +204,7 @@ proptest! {
     #[test]
     fn homography_4pt_reproduces_true_h(seed in any::<u64>()) {
         let mut rng = SplitMix64(seed);
-        let mut h = [[0.0; 3]; 3];
-        for (i, row) in h.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = if i == j { 1.0 } else { 0.0 } + rng.range(-0.3, 0.3);
-            }
-        }
-        h[2][0] *= 1e-3; h[2][1] *= 1e-3; h[0][2] = rng.range(-50.0, 50.0); h[1][2] = rng.range(-50.0, 50.0);
+        let h = random_homography(&mut rng);
         let map = |p: &Point| { let v = linalg::mul_vec(&h, &[p[0], p[1], 1.0]); [v[0] / v[2], v[1] / v[2]] };
         let a: [Point; 4] = std::array::from_fn(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)]);
         let b: [Point; 4] = std::array::from_fn(|i| map(&a[i]));

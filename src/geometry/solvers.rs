@@ -247,12 +247,18 @@ pub fn homography_dlt(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<V
         return Ok(vec![]);
     }
     let h = linalg::from_row_major(&(0..9).map(|r| v[r][8]).collect::<Vec<_>>());
-    let Some(t1i) = linalg::inverse(&t1) else { return Ok(vec![]) };
-    let h = linalg::mul(&linalg::mul(&t1i, &h), &t0);
+    Ok(denormalized_homography(&h, &t0, &t1))
+}
+
+/// `T1⁻¹ H T0` of a homography `h` between Hartley-normalised coordinates, normalised
+/// ([`linalg::normalize_projective`]); empty when it is (numerically) singular.
+fn denormalized_homography(h: &Mat3, t0: &Mat3, t1: &Mat3) -> Vec<Mat3> {
+    let Some(t1i) = linalg::inverse(t1) else { return vec![] };
+    let h = linalg::mul(&linalg::mul(&t1i, h), t0);
     if linalg::det(&h).abs() <= 1e-14 * linalg::norm(&h).powi(3) {
-        return Ok(vec![]);
+        return vec![];
     }
-    Ok(linalg::normalize_projective(&h).into_iter().collect())
+    linalg::normalize_projective(&h).into_iter().collect()
 }
 
 /// The same weighted least-squares homography as [`homography_dlt`] (the unit `h` minimising
@@ -315,12 +321,7 @@ pub fn homography_dlt_normal(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> R
         return Ok(vec![]);
     }
     let h = linalg::from_row_major(&(0..9).map(|r| vecs[r][0]).collect::<Vec<_>>());
-    let Some(t1i) = linalg::inverse(&t1) else { return Ok(vec![]) };
-    let h = linalg::mul(&linalg::mul(&t1i, &h), &t0);
-    if linalg::det(&h).abs() <= 1e-14 * linalg::norm(&h).powi(3) {
-        return Ok(vec![]);
-    }
-    Ok(linalg::normalize_projective(&h).into_iter().collect())
+    Ok(denormalized_homography(&h, &t0, &t1))
 }
 
 /// The homography `H` with `x̃1ᵢ ∼ H x̃0ᵢ` for exactly 4 correspondences (pixels), in closed form
