@@ -210,8 +210,7 @@ pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>
 /// for the small fixed-size normal matrices of the least-squares fits, where a general SVD's setup
 /// costs more than the arithmetic). Returns the eigenvalues in increasing order and the matrix whose
 /// column `k` is the unit eigenvector of eigenvalue `k`. Sweeps stop when the off-diagonal part is
-/// below `1e-15` of the Frobenius norm (at most 30 sweeps; cyclic Jacobi converges quadratically,
-/// 9×9 matrices take 6–8).
+/// below `1e-15` of the Frobenius norm (at most 30 sweeps; cyclic Jacobi converges quadratically).
 pub fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N]) {
     let mut a = *a;
     let mut v = [[0.0f64; N]; N];

@@ -473,7 +473,7 @@ struct Problem<'a> {
     c0: Vec<Point>,
     c1: Vec<Point>,
     /// The pixel coordinates again, one array per coordinate (`[x0, y0, x1, y1]`), for the
-    /// blockwise scoring loop of [`Problem::bounded_loss`].
+    /// blockwise scoring loop of [`Problem::bounded_loss`] (E and F; empty for H).
     soa: [Vec<f64>; 4],
     loss: MagsacLoss,
     k0: Mat3,
@@ -818,12 +818,17 @@ pub fn estimate(
     } else {
         (x0.to_vec(), x1.to_vec())
     };
-    let soa = [
-        x0.iter().map(|p| p[0]).collect(),
-        x0.iter().map(|p| p[1]).collect(),
-        x1.iter().map(|p| p[0]).collect(),
-        x1.iter().map(|p| p[1]).collect(),
-    ];
+    // Only the Sampson scoring of E and F reads them (H scores by transfer error from px0/px1).
+    let soa = if kind == ModelKind::Homography {
+        Default::default()
+    } else {
+        [
+            x0.iter().map(|p| p[0]).collect(),
+            x0.iter().map(|p| p[1]).collect(),
+            x1.iter().map(|p| p[0]).collect(),
+            x1.iter().map(|p| p[1]).collect(),
+        ]
+    };
     let prob = Problem { kind, px0: x0, px1: x1, c0, c1, soa, loss: MagsacLoss::new(cfg.threshold), k0, k0i, k1i };
     let n = x0.len();
     let mut sampler = match &cfg.prosac_confidence {

@@ -22,7 +22,7 @@ use super::solvers::Point;
 /// Relative cost decrease below which an accepted step ends the refinement. Later steps of the
 /// re-weighted problem keep shaving off ever smaller amounts (at 1e-10 the local optimisation used all
 /// of its 12 steps in 261 of 287 calls) without moving the pose measurably: at 1e-6 the poses of
-/// `scripts/bench_geometry.py`'s 800 scenes keep their AUC to 0.001, for ~5% less time.
+/// `scripts/bench_geometry.py`'s 800 scenes keep their AUC to 0.001, for ~2% less time.
 const CONVERGED: f64 = 1e-6;
 
 /// Outcome of [`refine_essential`].
@@ -43,7 +43,8 @@ fn tangent_basis(t: &[f64; 3]) -> ([f64; 3], [f64; 3]) {
     (b1, linalg::cross(t, &b1))
 }
 
-/// Signed Sampson distance of `x̃1ᵀ F x̃0` and `(l = F x̃0, m = Fᵀ x̃1, C, √D)`.
+/// Terms of the signed Sampson distance `x̃1ᵀ F x̃0 / √D`: `(l = F x̃0, m = Fᵀ x̃1, C = x̃1ᵀ F x̃0, D)`
+/// with `D = l₁² + l₂² + m₁² + m₂²` (squared: the cost needs only `C² / D`, the Jacobian takes the root).
 #[inline]
 fn sampson_terms(f: &Mat3, a: &Point, b: &Point) -> ([f64; 3], [f64; 3], f64, f64) {
     let l = [
@@ -57,8 +58,7 @@ fn sampson_terms(f: &Mat3, a: &Point, b: &Point) -> ([f64; 3], [f64; 3], f64, f6
         f[0][2] * b[0] + f[1][2] * b[1] + f[2][2],
     ];
     let c = b[0] * l[0] + b[1] * l[1] + l[2];
-    let d = (l[0] * l[0] + l[1] * l[1] + m[0] * m[0] + m[1] * m[1]).sqrt();
-    (l, m, c, d)
+    (l, m, c, l[0] * l[0] + l[1] * l[1] + m[0] * m[0] + m[1] * m[1])
 }
 
 struct Pixels<'a> {
@@ -78,15 +78,8 @@ impl Pixels<'_> {
         let mut c = 0.0;
         for &i in self.idx {
             // ρ from the squared distance: no square root, and no division for outliers.
-            let (a, b) = (&self.x0[i], &self.x1[i]);
-            let l = [
-                f[0][0] * a[0] + f[0][1] * a[1] + f[0][2],
-                f[1][0] * a[0] + f[1][1] * a[1] + f[1][2],
-                f[2][0] * a[0] + f[2][1] * a[1] + f[2][2],
-            ];
-            let m = [f[0][0] * b[0] + f[1][0] * b[1] + f[2][0], f[0][1] * b[0] + f[1][1] * b[1] + f[2][1]];
-            let num = b[0] * l[0] + b[1] * l[1] + l[2];
-            c += loss.loss_fast_ratio(num * num, l[0] * l[0] + l[1] * l[1] + m[0] * m[0] + m[1] * m[1]);
+            let (_, _, num, d2) = sampson_terms(&f, &self.x0[i], &self.x1[i]);
+            c += loss.loss_fast_ratio(num * num, d2);
         }
         c
     }
@@ -172,7 +165,8 @@ pub fn refine_essential(
         let mut g = [0.0f64; 5];
         for &i in idx {
             let (a, b) = (&x0[i], &x1[i]);
-            let (l, m, c, d) = sampson_terms(&f, a, b);
+            let (l, m, c, d2) = sampson_terms(&f, a, b);
+            let d = d2.sqrt();
             if !(d > 0.0) {
                 continue;
             }

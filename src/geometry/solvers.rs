@@ -265,12 +265,12 @@ fn denormalized_homography(h: &Mat3, t0: &Mat3, t1: &Mat3) -> Vec<Mat3> {
 /// `Σᵢ wᵢ ‖Aᵢ h‖²` over the Hartley-normalised DLT rows `Aᵢ`), from the 9×9 normal matrix
 /// `M = Σᵢ wᵢ AᵢᵀAᵢ` instead of the `2n × 9` system: `h` is the eigenvector of `M`'s smallest
 /// eigenvalue. Accumulating `M` costs 24 multiply-adds per correspondence and the decomposition
-/// (cyclic Jacobi, [`linalg::sym_eigen`]) is of a fixed 9×9 matrix, against a Householder QR of all
-/// `2n` rows: several times faster on hundreds of points (the polishing steps of MAGSAC++). Squaring the system's condition number costs digits
-/// only on ill-conditioned sets; with the normalisation the result agrees with [`homography_dlt`]
-/// to ~1e-10 relative on well-spread points (`tests/geometry_solvers.rs`). Empty when fewer than 4
-/// correspondences carry weight, when the smallest two eigenvalues both vanish (a rank drop), or
-/// when `H` is singular.
+/// (cyclic Jacobi, [`linalg::sym_eigen`]) is of a fixed 9×9 matrix, against a Householder QR and SVD
+/// of all `2n` rows. Squaring the system's condition number costs digits only on ill-conditioned
+/// sets; with the normalisation it agrees with [`homography_dlt`] to 1e-8 (projective distance) on
+/// noisy, weighted, well-spread points (`tests/geometry_solvers.rs`). The same input errors as
+/// [`homography_dlt`]; empty when the smallest two eigenvalues both vanish (a rank drop, e.g.
+/// collinear points) or when `H` is singular.
 pub fn homography_dlt_normal(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<Vec<Mat3>> {
     check_input("homography DLT", x0, x1, w, 4)?;
     let (Some(t0), Some(t1)) = (hartley(x0, w), hartley(x1, w)) else { return Ok(vec![]) };
