@@ -254,6 +254,58 @@ proptest! {
         }
     }
 
+    /// The plane-visibility test against cheirality by triangulation: on exact points of a tilted
+    /// plane in front of both cameras, the true decomposition sees the whole plane
+    /// ([`pose::plane_front_fraction`] = 1), and for every decomposition, a fraction of 1 holds
+    /// exactly when one of its essential matrix's poses triangulates every point in front of both
+    /// cameras ([`pose::cheiral_pose_all`]) — the twin of a plane whose horizon crosses the points is
+    /// no pose.
+    #[test]
+    fn plane_visibility_is_cheirality(seed in any::<u64>()) {
+        let mut rng = SplitMix64(seed);
+        let r = rotation(&mut rng, 0.5);
+        let n = [rng.range(-0.8, 0.8), rng.range(-0.8, 0.8), 1.0];
+        let nn = linalg::dot(&n, &n).sqrt();
+        let n = n.map(|v| v / nn);
+        let d = rng.range(2.0, 8.0);
+        let t = [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)];
+        let (mut x0, mut x1) = (vec![], vec![]);
+        for _ in 0..10_000 {
+            if x0.len() == 40 {
+                break;
+            }
+            let x = [rng.range(-0.6, 0.6), rng.range(-0.45, 0.45)];
+            let nx = n[0] * x[0] + n[1] * x[1] + n[2];
+            if nx < 0.05 {
+                continue;
+            }
+            let z = d / nx;
+            let p = [x[0] * z, x[1] * z, z];
+            let q = linalg::mul_vec(&r, &p);
+            let q = [q[0] + t[0], q[1] + t[1], q[2] + t[2]];
+            if q[2] < 0.05 * z {
+                continue;
+            }
+            x0.push(x);
+            x1.push([q[0] / q[2], q[1] / q[2]]);
+        }
+        prop_assume!(x0.len() == 40);
+        let h: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] + t[i] / d * n[j]));
+        prop_assume!(linalg::det(&h) > 0.0 && linalg::dot(&t, &t).sqrt() / d > 0.02);
+        let sols = pose::decompose_homography(&h).expect("a decomposition");
+        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        let truth = sols.iter().find(|(rr, _, nc)| diff(rr.as_flattened(), r.as_flattened()) < 1e-8 && diff(nc, &n) < 1e-8);
+        prop_assert!(truth.is_some(), "the true decomposition is among the four");
+        prop_assert_eq!(pose::plane_front_fraction(&truth.unwrap().2, &x0), 1.0);
+        for (rr, tt, nc) in &sols {
+            // Points within 1e-6 of the horizon triangulate at depths ~1e6: their sign is rounding.
+            prop_assume!(x0.iter().all(|x| (nc[0] * x[0] + nc[1] * x[1] + nc[2]).abs() > 1e-6));
+            let visible = pose::plane_front_fraction(nc, &x0) == 1.0;
+            let cheiral = pose::cheiral_pose_all(&pose::essential_from_rt(rr, tt), &x0, &x1).is_some();
+            prop_assert_eq!(visible, cheiral, "n = {:?}, fraction {}", nc, pose::plane_front_fraction(nc, &x0));
+        }
+    }
+
     #[test]
     fn essential_linear_and_pose(seed in any::<u64>(), n in 8usize..50) {
         let (r, t, a, b) = scene(seed, n);

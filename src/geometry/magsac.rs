@@ -43,7 +43,14 @@
 //! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
 //! its two essential matrices, and — when the plane holds at least [`PLANAR_CONTENDER`] of E's
 //! inliers — each is polished like E (refinement over all correspondences with
-//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins.
+//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins,
+//! except that a twin must be physical: the plane's points in front of camera 0 on its plane
+//! ([`pose::plane_front_fraction`] ≥ [`PLANAR_VISIBLE`]). When one twin is and the other is not,
+//! the other does not contend, nor does E when it is nearer the non-physical twin. The data alone
+//! cannot tell the twins apart here — on the benchmark the wrong twin, polished, has the lower loss
+//! about as often as the true one (its epipole often lies inside the image, where the epipolar
+//! constraint also absorbs outliers) — but the plane's visibility often can: on the benchmark's
+//! near-planar scenes AUC@5/10/20 went from 0.326/0.437/0.538 to 0.361/0.491/0.604.
 //! (Reporting the plane's own, unpolished pose when the plane holds nearly all inliers helped the
 //! benchmark's near-planar scenes but cost accuracy on small-baseline 3D scenes, whose points all fit
 //! the infinite homography within 3τ: not done.)
@@ -285,6 +292,11 @@ pub const PLANAR_ITERATIONS: usize = 50;
 /// essential model's inliers (below it the scene is not near-planar, and polishing the twins costs
 /// time without changing the result: same pooled AUC on the 8 benchmark seeds).
 pub const PLANAR_CONTENDER: f64 = 0.8;
+/// A plane-induced pose is physical when at least this fraction of the plane's inliers lie in front
+/// of camera 0 on its plane ([`pose::plane_front_fraction`]). Not 1: a wrong inlier of the
+/// homography near the plane's horizon line must not veto the true pose. (On the benchmark's 200
+/// near-planar scenes 0.98 and 0.99 give the same AUC, 1 one or two scenes more, 0.95 fewer.)
+pub const PLANAR_VISIBLE: f64 = 0.99;
 
 impl MagsacLoss {
     /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
@@ -636,10 +648,12 @@ impl Problem<'_> {
     /// module documentation): the homography of its inliers (`r ≤ τ`, pixels) by MAGSAC++ with
     /// threshold [`PLANAR_THRESHOLD`]` · τ` and [`PLANAR_ITERATIONS`] iterations (σ-consensus++ only on
     /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
-    /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), and the fraction of
-    /// the inliers within the homography's tolerance. No twins with fewer than 8 inliers or without a
-    /// homography.
-    fn planar_essentials(&self, res: &[f64], seed: u64) -> (Vec<Mat3>, f64) {
+    /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), each with its
+    /// visibility: whether the plane's points lie in front of camera 0 on that decomposition's plane
+    /// (`nᵀ x̃0 > 0` for at least [`PLANAR_VISIBLE`] of the homography's inliers, with `n` or `−n`:
+    /// the decompositions come in pairs `(R, ±t, ±n)`), and the fraction of the inliers within the
+    /// homography's tolerance. No twins with fewer than 8 inliers or without a homography.
+    fn planar_essentials(&self, res: &[f64], seed: u64) -> (Vec<(Mat3, bool)>, f64) {
         let idx: Vec<usize> = (0..res.len()).filter(|&i| res[i] <= self.loss.threshold).collect();
         if idx.len() < 8 {
             return (Vec::new(), 0.0);
@@ -658,11 +672,15 @@ impl Problem<'_> {
         let frac = h.num_inliers as f64 / idx.len() as f64;
         let hc = linalg::mul(&linalg::mul(&self.k1i, &h.model), &self.k0);
         let Some(sols) = pose::decompose_homography(&hc) else { return (Vec::new(), frac) };
+        let plane: Vec<Point> = idx.iter().zip(&h.inliers).filter(|(_, &inl)| inl).map(|(&i, _)| self.c0[i]).collect();
+        let visible = |n: &[f64; 3]| pose::plane_front_fraction(n, &plane) >= PLANAR_VISIBLE;
         // Solutions 2 and 3 negate (t, n) of 0 and 1: the same essential matrices up to sign.
         (
             sols[..2]
                 .iter()
-                .filter_map(|(r, t, _)| linalg::normalize_projective(&pose::essential_from_rt(r, t)))
+                .filter_map(|(r, t, n)| {
+                    linalg::normalize_projective(&pose::essential_from_rt(r, t)).map(|e| (e, visible(n)))
+                })
                 .collect(),
             frac,
         )
@@ -670,9 +688,11 @@ impl Problem<'_> {
 
     /// The near-planar competition (see the module documentation) for the polished essential model
     /// `e` (MAGSAC++ loss `l`, residuals `res`): each plane-induced pose of [`Problem::planar_essentials`]
-    /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among `e` and
-    /// the polished twins wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of
-    /// its inliers). Returns the model and its MAGSAC++ loss.
+    /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among the
+    /// contenders wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of its
+    /// inliers). When some of the plane's poses are physical and some are not, only the physical ones
+    /// contend, and `e` only when it is nearer a physical one than a non-physical one: the twin of a
+    /// plane seen from behind is no pose, however well it fits. Returns the model and its MAGSAC++ loss.
     fn planar_select(&self, e: Mat3, l: f64, res: &[f64], seed: u64, scratch: &mut Scratch) -> (Mat3, f64) {
         let (twins, plane_fraction) = self.planar_essentials(res, seed);
         if plane_fraction < PLANAR_CONTENDER {
@@ -680,8 +700,25 @@ impl Problem<'_> {
         }
         let pl = MagsacLoss::polishing(self.loss.threshold);
         let mut pres = Vec::with_capacity(res.len());
-        let mut best = (pl.total_fast(res), e, l);
-        for twin in &twins {
+        let mixed = twins.iter().any(|t| t.1) && twins.iter().any(|t| !t.1);
+        let e_contends = !mixed || {
+            // ‖a ∓ b‖: essential matrices are defined up to sign.
+            let dist = |a: &Mat3, b: &Mat3| {
+                let (mut dm, mut dp) = (0.0, 0.0);
+                for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
+                    dm += (x - y) * (x - y);
+                    dp += (x + y) * (x + y);
+                }
+                f64::min(dm, dp)
+            };
+            let en = linalg::normalize_projective(&e).unwrap_or(e);
+            twins.iter().min_by(|a, b| dist(&en, &a.0).total_cmp(&dist(&en, &b.0))).is_some_and(|t| t.1)
+        };
+        let mut best = (if e_contends { pl.total_fast(res) } else { f64::INFINITY }, e, l);
+        for (twin, physical) in &twins {
+            if mixed && !physical {
+                continue;
+            }
             self.residuals(twin, &mut pres);
             // The twin's own loss stands when the refinement cannot run (too few inliers).
             let twin_l = self.bounded_loss(twin, f64::INFINITY).unwrap_or(f64::INFINITY);

@@ -135,6 +135,28 @@ pub fn rotation_exp(w: &[f64; 3]) -> Mat3 {
     r
 }
 
+/// How much of a plane camera 0 can see, for a decomposition `(R, t, n)` of
+/// [`decompose_homography`]: the fraction of the calibrated points `x0` (`[x, y]` of
+/// `x̃ = (x, y, 1)`, points of the plane) on one side of the plane's horizon, `max(#{nᵀx̃ > 0},
+/// #{nᵀx̃ < 0}) / len`. A point on the plane `nᵀX = d` (`d > 0`) seen along `x̃` has depth
+/// `d / nᵀx̃`, so it lies in front of camera 0 exactly when `nᵀx̃ > 0` for this `n`, or `< 0` for
+/// the partner solution `(R, −t, −n)`; a decomposition whose fraction is below 1 puts some of the
+/// plane behind the camera under both signs and is no physical pose for these points. 0 for no
+/// points.
+pub fn plane_front_fraction(n: &[f64; 3], x0: &[Point]) -> f64 {
+    let (mut front, mut behind) = (0usize, 0usize);
+    for x in x0 {
+        let depth_sign = n[0] * x[0] + n[1] * x[1] + n[2];
+        front += usize::from(depth_sign > 0.0);
+        behind += usize::from(depth_sign < 0.0);
+    }
+    if x0.is_empty() {
+        0.0
+    } else {
+        front.max(behind) as f64 / x0.len() as f64
+    }
+}
+
 /// One solution `(R, t, n)` of [`decompose_homography`]: `H = R + t nᵀ`, `|n| = 1`.
 pub type PlanarPose = (Mat3, [f64; 3], [f64; 3]);
 
