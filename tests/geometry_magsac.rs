@@ -333,11 +333,12 @@ fn near_planar_scene(seed: u64) -> Option<Scene> {
 
 /// Near-planar scenes, where the epipolar fit is ill-conditioned and the RANSAC loop alone often
 /// ends near the plane's twin pose: with the plane-induced hypotheses (polished twins competing under
-/// the polishing loss, non-physical twins excluded by the plane's visibility) at least 85 of the 158
-/// generated scenes (2 of 160 seeds draw a pose that leaves the plane out of view) get a pose error
-/// below 5°: 90 at the time of writing, 70 before the visibility test, 69 with the unpolished twins
-/// and a 2% margin that came before (which, on the first 40 scenes, got 17 where the estimator
-/// without plane hypotheses got 14).
+/// the polishing loss with correspondences behind a camera counted as outliers, non-physical twins
+/// excluded by the plane's visibility) at least 100 of the 158 generated scenes (2 of 160 seeds draw
+/// a pose that leaves the plane out of view) get a pose error below 5°: 105 at the time of writing,
+/// 90 without the cheirality in the loss, 70 without either, 69 with the unpolished twins and a 2%
+/// margin that came before (which, on the first 40 scenes, got 17 where the estimator without plane
+/// hypotheses got 14).
 #[test]
 fn essential_near_planar_scenes() {
     let (mut good, mut count) = (0, 0);
@@ -354,5 +355,5 @@ fn essential_near_planar_scenes() {
     }
     println!("{good} of {count} below 5°");
     assert_eq!(count, 158);
-    assert!(good >= 85, "{good} of {count} scenes below 5°");
+    assert!(good >= 100, "{good} of {count} scenes below 5°");
 }

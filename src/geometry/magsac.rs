@@ -44,13 +44,17 @@
 //! its two essential matrices, and — when the plane holds at least [`PLANAR_CONTENDER`] of E's
 //! inliers — each is polished like E (refinement over all correspondences with
 //! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins,
-//! except that a twin must be physical: the plane's points in front of camera 0 on its plane
-//! ([`pose::plane_front_fraction`] ≥ [`PLANAR_VISIBLE`]). When one twin is and the other is not,
-//! the other does not contend, nor does E when it is nearer the non-physical twin. The data alone
-//! cannot tell the twins apart here — on the benchmark the wrong twin, polished, has the lower loss
-//! about as often as the true one (its epipole often lies inside the image, where the epipolar
-//! constraint also absorbs outliers) — but the plane's visibility often can: on the benchmark's
-//! near-planar scenes AUC@5/10/20 went from 0.326/0.437/0.538 to 0.361/0.491/0.604.
+//! where a correspondence that the candidate explains only with a point behind either camera counts
+//! as an outlier ([`Problem::cheiral_loss`], as PoseLib's MSAC score counts it), and a twin must be
+//! physical: the plane's points in front of camera 0 on its plane ([`pose::plane_front_fraction`]
+//! ≥ [`PLANAR_VISIBLE`]); when one twin is and the other is not, the other does not contend, nor
+//! does E when it is nearer the non-physical twin. Why both: the epipolar residuals alone cannot
+//! tell the twins apart — on the benchmark's near-planar scenes the wrong twin, polished, had the
+//! lower plain loss in 21 of the 26 scenes where it won and PoseLib found the true pose, mostly
+//! because its epipole lies inside the image, where any correspondence is close to some epipolar
+//! line and outliers near the epipole pass as inliers; those mostly triangulate behind a camera.
+//! Benchmark near-planar AUC@5/10/20: 0.326/0.437/0.538 with the plain loss, 0.361/0.491/0.604 with
+//! the visibility test, 0.431/0.583/0.712 with both (0.425/0.575/0.703 with the cheirality alone).
 //! (Reporting the plane's own, unpolished pose when the plane holds nearly all inliers helped the
 //! benchmark's near-planar scenes but cost accuracy on small-baseline 3D scenes, whose points all fit
 //! the infinite homography within 3τ: not done.)
@@ -714,7 +718,7 @@ impl Problem<'_> {
             let en = linalg::normalize_projective(&e).unwrap_or(e);
             twins.iter().min_by(|a, b| dist(&en, &a.0).total_cmp(&dist(&en, &b.0))).is_some_and(|t| t.1)
         };
-        let mut best = (if e_contends { pl.total_fast(res) } else { f64::INFINITY }, e, l);
+        let mut best = (if e_contends { self.cheiral_loss(&e, &pl, &mut pres) } else { f64::INFINITY }, e, l);
         for (twin, physical) in &twins {
             if mixed && !physical {
                 continue;
@@ -723,13 +727,29 @@ impl Problem<'_> {
             // The twin's own loss stands when the refinement cannot run (too few inliers).
             let twin_l = self.bounded_loss(twin, f64::INFINITY).unwrap_or(f64::INFINITY);
             let (polished, polished_l) = self.polish_essential(twin, twin_l, &pres, 50, scratch);
-            self.residuals(&polished, &mut pres);
-            let c = pl.total_fast(&pres);
+            let c = self.cheiral_loss(&polished, &pl, &mut pres);
             if c < best.0 {
                 best = (c, polished, polished_l);
             }
         }
         (best.1, best.2)
+    }
+
+    /// `Σ ρ(rᵢ)` of the essential model `m` under `loss`, with every correspondence within the loss's
+    /// cut-off that triangulates behind either camera (for the pose of `m` that puts the most of
+    /// them in front, [`pose::recover_pose`]) counted as an outlier, as PoseLib's MSAC score does: a
+    /// model that explains a correspondence only with negative depth does not explain it. `res`
+    /// receives the residuals of `m`.
+    fn cheiral_loss(&self, m: &Mat3, loss: &MagsacLoss, res: &mut Vec<f64>) -> f64 {
+        self.residuals(m, res);
+        let mask: Vec<bool> = res.iter().map(|&r| r <= loss.threshold).collect();
+        let Ok((r, t, _)) = pose::recover_pose(m, &self.c0, &self.c1, Some(&mask)) else { return f64::INFINITY };
+        let mut total = 0.0;
+        for i in 0..res.len() {
+            let in_front = || matches!(pose::triangulate_depths(&r, &t, &self.c0[i], &self.c1[i]), Some((d0, d1)) if d0 > 0.0 && d1 > 0.0);
+            total += loss.loss_fast(if mask[i] && !in_front() { f64::INFINITY } else { res[i] });
+        }
+        total
     }
 
     /// Weighted least squares from the MAGSAC++ weights `w` of the current model `cur`. For E and F
