@@ -49,10 +49,11 @@
 //! physical: the plane's points in front of camera 0 on its plane ([`pose::plane_front_fraction`]
 //! ≥ [`PLANAR_VISIBLE`]); when one twin is and the other is not, the other does not contend, nor
 //! does E when it is nearer the non-physical twin. Why both: the epipolar residuals alone cannot
-//! tell the twins apart — on the benchmark's near-planar scenes the wrong twin, polished, had the
-//! lower plain loss in 21 of the 26 scenes where it won and PoseLib found the true pose, mostly
-//! because its epipole lies inside the image, where any correspondence is close to some epipolar
-//! line and outliers near the epipole pass as inliers; those mostly triangulate behind a camera.
+//! tell the twins apart — on the benchmark's near-planar scenes, in 21 of the 26 where the wrong
+//! twin won and PoseLib found the true pose, the wrong pose had the lower MSAC score (squared
+//! Sampson distance truncated at τ), and the true pose unrefined a higher one than it in 24: its
+//! epipole often lies inside the image, where every correspondence is close to some epipolar line,
+//! so outliers near the epipole pass as inliers; many of those triangulate behind a camera.
 //! Benchmark near-planar AUC@5/10/20: 0.326/0.437/0.538 with the plain loss, 0.361/0.491/0.604 with
 //! the visibility test, 0.431/0.583/0.712 with both (0.425/0.575/0.703 with the cheirality alone).
 //! (Reporting the plane's own, unpolished pose when the plane holds nearly all inliers helped the

@@ -70,7 +70,7 @@ pub struct EstimateArgs {
     /// Maximum number of RANSAC iterations.
     #[arg(long, default_value_t = 10_000)]
     max_iterations: usize,
-    /// Minimum number of RANSAC iterations (default 500 for essential, 50 otherwise).
+    /// Minimum number of RANSAC iterations (default 250 for essential, 50 otherwise).
     #[arg(long)]
     min_iterations: Option<usize>,
     /// Output JSON.
@@ -164,8 +164,12 @@ struct BatchResult {
     estimate_ms: f64,
 }
 
+/// The sample floor: for E, 250 gave the same AUC as 500 on the geometry benchmark's 8 × 100 scenes
+/// and 10 × 100 others at 0.82× the time; 100 the same there but −0.01 AUC on small-baseline scenes
+/// (`scripts/bench_geometry.py --baseline 0.005,0.03`), where a lucky early model ends the adaptive
+/// count too soon.
 fn min_iterations(a: &EstimateArgs, kind: ModelKind) -> usize {
-    a.min_iterations.unwrap_or(if kind == ModelKind::Essential { 500 } else { 50 })
+    a.min_iterations.unwrap_or(if kind == ModelKind::Essential { 250 } else { 50 })
 }
 
 fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Result<(), Error> {
