@@ -58,6 +58,18 @@ fn random_homography(rng: &mut SplitMix64) -> Mat3 {
 
 /// Distance of the solution nearest to `truth` ([`dist_projective`]; infinite for none, NaN-safe:
 /// a NaN distance never counts as near).
+/// A camera pair and a plane: rotation up to 0.5 rad, unit normal `(a, b, 1)/‖·‖` with
+/// `|a|, |b| ≤ tilt`, distance `d ∈ [2, 8]`, translation uniform in `±t_half` per axis.
+fn random_plane_pose(rng: &mut SplitMix64, tilt: f64, t_half: [f64; 3]) -> (Mat3, [f64; 3], f64, [f64; 3]) {
+    let r = rotation(rng, 0.5);
+    let n = [rng.range(-tilt, tilt), rng.range(-tilt, tilt), 1.0];
+    let nn = linalg::dot(&n, &n).sqrt();
+    let n = n.map(|v| v / nn);
+    let d = rng.range(2.0, 8.0);
+    let t = t_half.map(|h| rng.range(-h, h));
+    (r, n, d, t)
+}
+
 fn nearest(sols: &[Mat3], truth: &Mat3) -> f64 {
     sols.iter().map(|e| dist_projective(e, truth)).filter(|d| !d.is_nan()).fold(f64::INFINITY, f64::min)
 }
@@ -228,13 +240,7 @@ proptest! {
     /// every solution reproduces the normalised H.
     #[test]
     fn homography_decomposition_recovers_plane_pose(seed in any::<u64>(), s in 0.1f64..10.0, neg in any::<bool>()) {
-        let mut rng = SplitMix64(seed);
-        let r = rotation(&mut rng, 0.5);
-        let n = [rng.range(-0.5, 0.5), rng.range(-0.5, 0.5), 1.0];
-        let nn = linalg::dot(&n, &n).sqrt();
-        let n = n.map(|v| v / nn);
-        let d = rng.range(2.0, 8.0);
-        let t = [rng.range(-1.0, 1.0), rng.range(-0.5, 0.5), rng.range(-0.3, 0.3)];
+        let (r, n, d, t) = random_plane_pose(&mut SplitMix64(seed), 0.5, [1.0, 0.5, 0.3]);
         let td = t.map(|v| v / d);
         prop_assume!(linalg::dot(&td, &td).sqrt() > 0.02);
         let h: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] + td[i] * n[j]));
@@ -263,12 +269,7 @@ proptest! {
     #[test]
     fn plane_visibility_is_cheirality(seed in any::<u64>()) {
         let mut rng = SplitMix64(seed);
-        let r = rotation(&mut rng, 0.5);
-        let n = [rng.range(-0.8, 0.8), rng.range(-0.8, 0.8), 1.0];
-        let nn = linalg::dot(&n, &n).sqrt();
-        let n = n.map(|v| v / nn);
-        let d = rng.range(2.0, 8.0);
-        let t = [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)];
+        let (r, n, d, t) = random_plane_pose(&mut rng, 0.8, [1.0, 1.0, 1.0]);
         let (mut x0, mut x1) = (vec![], vec![]);
         for _ in 0..10_000 {
             if x0.len() == 40 {
