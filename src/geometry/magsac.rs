@@ -300,7 +300,8 @@ pub const PLANAR_CONTENDER: f64 = 0.8;
 /// A plane-induced pose is physical when at least this fraction of the plane's inliers lie in front
 /// of camera 0 on its plane ([`pose::plane_front_fraction`]). Not 1: a wrong inlier of the
 /// homography near the plane's horizon line must not veto the true pose. (On the benchmark's 200
-/// near-planar scenes 0.98 and 0.99 give the same AUC, 1 one or two scenes more, 0.95 fewer.)
+/// near-planar scenes, measured before the competition's loss counted cheirality: 0.98 and 0.99
+/// gave the same AUC, 1 one or two scenes more, 0.95 fewer.)
 pub const PLANAR_VISIBLE: f64 = 0.99;
 
 impl MagsacLoss {
@@ -745,12 +746,12 @@ impl Problem<'_> {
         self.residuals(m, res);
         let mask: Vec<bool> = res.iter().map(|&r| r <= loss.threshold).collect();
         let Ok((r, t, _)) = pose::recover_pose(m, &self.c0, &self.c1, Some(&mask)) else { return f64::INFINITY };
-        let mut total = 0.0;
-        for i in 0..res.len() {
-            let in_front = || matches!(pose::triangulate_depths(&r, &t, &self.c0[i], &self.c1[i]), Some((d0, d1)) if d0 > 0.0 && d1 > 0.0);
-            total += loss.loss_fast(if mask[i] && !in_front() { f64::INFINITY } else { res[i] });
-        }
-        total
+        let behind = |i: usize| {
+            let depths = pose::triangulate_depths(&r, &t, &self.c0[i], &self.c1[i]);
+            !depths.is_some_and(|(d0, d1)| d0 > 0.0 && d1 > 0.0)
+        };
+        // Only correspondences inside the cut-off are triangulated: the others are outliers already.
+        (0..res.len()).map(|i| loss.loss_fast(if mask[i] && behind(i) { f64::INFINITY } else { res[i] })).sum()
     }
 
     /// Weighted least squares from the MAGSAC++ weights `w` of the current model `cur`. For E and F
