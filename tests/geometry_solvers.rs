@@ -414,6 +414,14 @@ fn homography_decomposition_degenerate_inputs() {
     let mut h = r;
     h[0][2] += 0.05;
     assert!(pose::decompose_homography(&h).is_some());
+    // Plane visibility: no points see nothing; points on the horizon (nᵀx̃ = 0) count on neither side;
+    // the larger side is the visible one, whichever the sign of n.
+    let n = [1.0, 0.0, 0.0];
+    assert_eq!(pose::plane_front_fraction(&n, &[]), 0.0);
+    assert_eq!(pose::plane_front_fraction(&n, &[[0.0, 0.3], [0.0, -0.2]]), 0.0);
+    let pts = [[0.1, 0.0], [0.2, 0.1], [0.3, -0.1], [-0.1, 0.0]];
+    assert_eq!(pose::plane_front_fraction(&n, &pts), 0.75);
+    assert_eq!(pose::plane_front_fraction(&[-1.0, 0.0, 0.0], &pts), 0.75);
 }
 
 /// On 20 000 seeded exact samples the allocation-free solver misses the true E (no solution
