@@ -51,7 +51,13 @@ def make_scene(rng, planar, baseline=(0.02, 0.3)):
     t = rng.normal(size=3)
     t = t / np.linalg.norm(t) * depth * rng.uniform(*baseline)
     pts = []
+    attempts = 0
     while len(pts) < n:
+        attempts += 1
+        if attempts > 1_000_000:
+            # The drawn pose leaves (nearly) all of the plane out of view in image 1: draw another
+            # scene (the other seeds' scenes, which never get here, stay as they were).
+            return make_scene(rng, planar, baseline)
         u, v = rng.uniform(0, 640), rng.uniform(0, 480)
         z = depth * (1 + (rng.uniform(-0.01, 0.01) if planar else rng.uniform(-0.5, 1.0)))
         X = np.array([(u - 320) / f * z, (v - 240) / f * z, z])
