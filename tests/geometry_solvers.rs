@@ -56,8 +56,6 @@ fn random_homography(rng: &mut SplitMix64) -> Mat3 {
     h
 }
 
-/// Distance of the solution nearest to `truth` ([`dist_projective`]; infinite for none, NaN-safe:
-/// a NaN distance never counts as near).
 /// A camera pair and a plane: rotation up to 0.5 rad, unit normal `(a, b, 1)/‖·‖` with
 /// `|a|, |b| ≤ tilt`, distance `d ∈ [2, 8]`, translation uniform in `±t_half` per axis.
 fn random_plane_pose(rng: &mut SplitMix64, tilt: f64, t_half: [f64; 3]) -> (Mat3, [f64; 3], f64, [f64; 3]) {
@@ -70,6 +68,8 @@ fn random_plane_pose(rng: &mut SplitMix64, tilt: f64, t_half: [f64; 3]) -> (Mat3
     (r, n, d, t)
 }
 
+/// Distance of the solution nearest to `truth` ([`dist_projective`]; infinite for none, NaN-safe:
+/// a NaN distance never counts as near).
 fn nearest(sols: &[Mat3], truth: &Mat3) -> f64 {
     sols.iter().map(|e| dist_projective(e, truth)).filter(|d| !d.is_nan()).fold(f64::INFINITY, f64::min)
 }

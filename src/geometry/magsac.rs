@@ -655,10 +655,8 @@ impl Problem<'_> {
     /// threshold [`PLANAR_THRESHOLD`]` · τ` and [`PLANAR_ITERATIONS`] iterations (σ-consensus++ only on
     /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
     /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), each with its
-    /// visibility: whether the plane's points lie in front of camera 0 on that decomposition's plane
-    /// (`nᵀ x̃0 > 0` for at least [`PLANAR_VISIBLE`] of the homography's inliers, with `n` or `−n`:
-    /// the decompositions come in pairs `(R, ±t, ±n)`), and the fraction of the inliers within the
-    /// homography's tolerance. No twins with fewer than 8 inliers or without a homography.
+    /// visibility ([`pose::plane_front_fraction`] of the homography's inliers ≥ [`PLANAR_VISIBLE`]),
+    /// and the fraction of the inliers within the homography's tolerance. No twins with fewer than 8 inliers or without a homography.
     fn planar_essentials(&self, res: &[f64], seed: u64) -> (Vec<(Mat3, bool)>, f64) {
         let idx: Vec<usize> = (0..res.len()).filter(|&i| res[i] <= self.loss.threshold).collect();
         if idx.len() < 8 {
@@ -720,7 +718,7 @@ impl Problem<'_> {
             let en = linalg::normalize_projective(&e).unwrap_or(e);
             twins.iter().min_by(|a, b| dist(&en, &a.0).total_cmp(&dist(&en, &b.0))).is_some_and(|t| t.1)
         };
-        let mut best = (if e_contends { self.cheiral_loss(&e, &pl, &mut pres) } else { f64::INFINITY }, e, l);
+        let mut best = (if e_contends { self.cheiral_loss(&e, res, &pl) } else { f64::INFINITY }, e, l);
         for (twin, physical) in &twins {
             if mixed && !physical {
                 continue;
@@ -729,7 +727,8 @@ impl Problem<'_> {
             // The twin's own loss stands when the refinement cannot run (too few inliers).
             let twin_l = self.bounded_loss(twin, f64::INFINITY).unwrap_or(f64::INFINITY);
             let (polished, polished_l) = self.polish_essential(twin, twin_l, &pres, 50, scratch);
-            let c = self.cheiral_loss(&polished, &pl, &mut pres);
+            self.residuals(&polished, &mut pres);
+            let c = self.cheiral_loss(&polished, &pres, &pl);
             if c < best.0 {
                 best = (c, polished, polished_l);
             }
@@ -740,10 +739,9 @@ impl Problem<'_> {
     /// `Σ ρ(rᵢ)` of the essential model `m` under `loss`, with every correspondence within the loss's
     /// cut-off that triangulates behind either camera (for the pose of `m` that puts the most of
     /// them in front, [`pose::recover_pose`]) counted as an outlier, as PoseLib's MSAC score does: a
-    /// model that explains a correspondence only with negative depth does not explain it. `res`
-    /// receives the residuals of `m`.
-    fn cheiral_loss(&self, m: &Mat3, loss: &MagsacLoss, res: &mut Vec<f64>) -> f64 {
-        self.residuals(m, res);
+    /// model that explains a correspondence only with negative depth does not explain it. `res`: the
+    /// residuals of `m` ([`Problem::residuals`]).
+    fn cheiral_loss(&self, m: &Mat3, res: &[f64], loss: &MagsacLoss) -> f64 {
         let mask: Vec<bool> = res.iter().map(|&r| r <= loss.threshold).collect();
         let Ok((r, t, _)) = pose::recover_pose(m, &self.c0, &self.c1, Some(&mask)) else { return f64::INFINITY };
         let behind = |i: usize| {

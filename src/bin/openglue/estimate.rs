@@ -165,7 +165,7 @@ struct BatchResult {
 }
 
 /// The sample floor: for E, 250 gave the same AUC as 500 on the geometry benchmark's 8 × 100 scenes
-/// and 10 × 100 others at 0.82× the time; 100 the same there but −0.01 AUC on small-baseline scenes
+/// and 10 × 100 others at 0.80× the time; 100 the same there but −0.01 AUC on small-baseline scenes
 /// (`scripts/bench_geometry.py --baseline 0.005,0.03`), where a lucky early model ends the adaptive
 /// count too soon.
 fn min_iterations(a: &EstimateArgs, kind: ModelKind) -> usize {
