@@ -107,7 +107,7 @@ def main():
                     help="heldout: the quality measurement; train: a validation set from the training photos "
                          "(new pairs: other seed and size than training) for choosing the match threshold")
     ap.add_argument("--seed", type=int, default=EVAL_SEED)
-    ap.add_argument("--photo-set", choices=("base", "extended"), default="extended",
+    ap.add_argument("--photo-set", choices=photos.PHOTO_SETS, default="extended",
                     help="with --photos train: which training photo set (photos.py)")
     ap.add_argument("--no-stereo", action="store_true")
     args = ap.parse_args()

@@ -49,7 +49,9 @@ def main():
     ap.add_argument("--width", type=int, default=512)
     ap.add_argument("--height", type=int, default=384)
     ap.add_argument("--seed", type=int, default=20261213)
-    ap.add_argument("--photos", choices=("base", "extended"), default="extended",
+    ap.add_argument("--first-shard", type=int, default=0,
+                    help="build shards from this one on (the ones before may be links to another set's shards)")
+    ap.add_argument("--photos", choices=photos.PHOTO_SETS, default="extended",
                     help="training photo set (photos.py); the shipped model's shards 0-39 used 'base', 40+ 'extended'")
     args = ap.parse_args()
 
@@ -58,7 +60,7 @@ def main():
     rgb = {n: photos.load_rgb(n) for n in names}
     spec = PairSpec(size=(args.width, args.height))
     k = args.max_keypoints
-    for shard in range(0, (args.pairs + args.shard_size - 1) // args.shard_size):
+    for shard in range(args.first_shard, (args.pairs + args.shard_size - 1) // args.shard_size):
         path = os.path.join(args.out, f"shard_{shard:05d}.npz")
         if os.path.exists(path):
             continue
