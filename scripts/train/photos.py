@@ -184,7 +184,13 @@ HELD_OUT = ("astronaut", "coffee", "chelsea", "motorcycle_left", "motorcycle_rig
 
 def path_of(name: str) -> str:
     base = _sources()
-    return base[name] if name in base else _extra_sources()[name]
+    if name in base:
+        return base[name]
+    for photo_set in PHOTO_SETS[1:]:  # fetch no archive of a later set than the photo's own
+        extra = _extra_sources(photo_set)
+        if name in extra:
+            return extra[name]
+    raise KeyError(f"photo {name!r}: not in any set of photos.py")
 
 
 def training_names(photo_set: str = "extended") -> List[str]:
