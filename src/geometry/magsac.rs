@@ -656,7 +656,8 @@ impl Problem<'_> {
     /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
     /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), each with its
     /// visibility ([`pose::plane_front_fraction`] of the homography's inliers ≥ [`PLANAR_VISIBLE`]),
-    /// and the fraction of the inliers within the homography's tolerance. No twins with fewer than 8 inliers or without a homography.
+    /// and the fraction of the inliers within the homography's tolerance. No twins with fewer than 8
+    /// inliers or without a homography.
     fn planar_essentials(&self, res: &[f64], seed: u64) -> (Vec<(Mat3, bool)>, f64) {
         let idx: Vec<usize> = (0..res.len()).filter(|&i| res[i] <= self.loss.threshold).collect();
         if idx.len() < 8 {
