@@ -53,10 +53,18 @@ def main():
                     help="build shards from this one on (the ones before may be links to another set's shards)")
     ap.add_argument("--photos", choices=photos.PHOTO_SETS, default="extended",
                     help="training photo set (photos.py); the shipped model's shards 0-39 used 'base', 40+ 'extended'")
+    ap.add_argument("--new-photos-only", action="store_true",
+                    help="draw only from the photos that --photos adds to the set before it (to give a newly added "
+                         "set as many pairs per photo as the older ones have)")
     args = ap.parse_args()
 
     os.makedirs(args.out, exist_ok=True)
     names = photos.training_names(args.photos)
+    if args.new_photos_only:
+        if args.photos == photos.PHOTO_SETS[0]:
+            raise SystemExit(f"--new-photos-only: {args.photos!r} is the first set, it adds to none")
+        older = set(photos.training_names(photos.PHOTO_SETS[photos.PHOTO_SETS.index(args.photos) - 1]))
+        names = [n for n in names if n not in older]
     rgb = {n: photos.load_rgb(n) for n in names}
     spec = PairSpec(size=(args.width, args.height))
     k = args.max_keypoints
