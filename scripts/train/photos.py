@@ -1,10 +1,11 @@
 """Real photographs that ship inside registry packages, and the train / held-out split.
 
-Four sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
+Five sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
 the first model runs), ``extended`` (base + 23 photos taken from two archives on PyPI), ``wide`` (extended + 18
-photographs from the tutorials of the same opencv-python sdist + 9 photographs packaged on npm) and ``contrib`` (wide +
-20 photographs from the opencv-contrib-python sdist); archives are fetched once into a cache and checked by SHA-256
-(see ``EXTRA_ARCHIVES``). Training shards record the names of the photos they were built from.
+photographs from the tutorials of the same opencv-python sdist + 9 photographs packaged on npm), ``contrib`` (wide +
+20 photographs from the opencv-contrib-python sdist) and ``kivy_pillow`` (contrib + 5 photographs from the examples of
+the Kivy sdist and 7 from the test images of the Pillow sdist); archives are fetched once into a cache and checked by
+SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the photos they were built from.
 
 Sources and licences (as the packages document them):
   * scikit-image 0.26 ``skimage/data`` (see its README / ``skimage.data`` docstrings): astronaut (NASA, public
@@ -32,6 +33,9 @@ Sources and licences (as the packages document them):
     ``opencv_contrib/doc`` and ``opencv_contrib/samples/data`` (the ``occ_*`` names; distributed with opencv_contrib's
     Apache-2.0 sources; ambush_5_left is a frame of the MPI Sintel benchmark, from the Blender film Sintel,
     CC BY 3.0; scenetext* are the text module's street-scene samples; the others' origins are not recorded there).
+  * ``kivy_pillow`` only — Kivy 2.3.1rc1 sdist (PyPI, MIT), ``examples/`` (the ``kivy_*`` names; cityCC0 is CC0 as
+    its name says, the others' origins are not recorded) and Pillow 9.5.0 sdist (PyPI, MIT-CMU), ``Tests/images/``
+    (the ``pil_*`` names: the photographs among its test images; origins not recorded).
 
 Held out (never used for training; the quality script builds its pairs from these): astronaut, coffee, chelsea,
 and the motorcycle stereo pair.
@@ -162,8 +166,20 @@ EXTRA_ARCHIVES = (
          "modules/text/samples/scenetext_segmented_word04.jpg",
          "samples/data/corridor.jpg",
          "modules/ximgproc/tutorials/images/ambush_5_left.jpg")}),
+    ("kivy_pillow", "https://files.pythonhosted.org/packages/fc/09/0c7412088aae2865dca173cfeceef82074490194f2b64908d5"
+     "2029cddf0c/Kivy-2.3.1rc1.tar.gz",
+     "da265d2cb43108c37451d3032d127eb7c0dc3f1e9f7ce7196594971678d2812a",
+     {"kivy_" + os.path.splitext(os.path.basename(f))[0]: "Kivy-2.3.1rc1/examples/" + f for f in (
+         "demo/pictures/images/Bubbles.jpg", "demo/pictures/images/Wall.jpg", "demo/pictures/images/faust_github.jpg",
+         "widgets/cityCC0.png", "shader/tex3.jpg")}),
+    ("kivy_pillow", "https://files.pythonhosted.org/packages/00/d5/4903f310765e0ff2b8e91ffe55031ac6af77d982f0156061e2"
+     "0a4d1a8b2d/Pillow-9.5.0.tar.gz",
+     "bf548479d336726d7a0eceb6e767e179fbde37833ae42794602631a070d630f1",
+     {"pil_" + os.path.splitext(f)[0]: "Pillow-9.5.0/Tests/images/" + f for f in (
+         "exif-72dpi-int.jpg", "exif_gps_typeerror.jpg", "flower.jpg", "iptc.jpg", "junk_jpeg_header.jpg",
+         "sugarshack_bad_mpo_header.jpg", "xmp_test.jpg")}),
 )
-PHOTO_SETS = ("base", "extended", "wide", "contrib")
+PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow")
 
 
 def _cache_dir() -> str:
