@@ -3,7 +3,9 @@
     python scripts/train/export.py --run /work/cache/run1 --binary target/release/openglue \
         --output fixtures/models/default.safetensors
 
-Also writes ``<output stem>.loss.csv`` (the loss curve) next to the model, and prints the training step.
+Also writes ``<output stem>.loss.csv`` (the run's loss curve up to the exported checkpoint's step; a run warm-started
+from another run's checkpoint carries that run's rows at the head of its ``loss.csv``) next to the model, and prints
+the training step.
 """
 from __future__ import annotations
 
@@ -18,17 +20,23 @@ import torch
 
 
 def set_match_threshold(path: str, threshold: float) -> None:
-    """Rewrite the stored config (safetensors metadata key ``openglue_config``) with a new match threshold."""
-    from safetensors import safe_open
-    from safetensors.torch import save_file
+    """Rewrite the stored config (safetensors metadata key ``openglue_config``) with a new match threshold.
 
-    with safe_open(path, "pt") as f:
-        meta = dict(f.metadata())
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    cfg = json.loads(meta["openglue_config"])
+    Only the JSON header is rewritten, with its keys in the order `openglue convert` wrote them, and the tensor
+    bytes are copied unchanged, so the same checkpoint always exports to the same bytes (the weights hash that
+    `openglue match` reports). Re-saving through ``safetensors.save_file`` would reorder the metadata keys from
+    one process to the next."""
+    with open(path, "rb") as f:
+        blob = f.read()
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8:8 + n])
+    cfg = json.loads(header["__metadata__"]["openglue_config"])
     cfg["match_threshold"] = threshold
-    meta["openglue_config"] = json.dumps(cfg)
-    save_file(tensors, path, metadata=meta)
+    header["__metadata__"]["openglue_config"] = json.dumps(cfg)
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header with spaces to 8-byte alignment
+    with open(path, "wb") as f:
+        f.write(len(text).to_bytes(8, "little") + text + blob[8 + n:])
 
 
 def main():
@@ -52,7 +60,8 @@ def main():
         shutil.copyfile(out_tmp, args.output + ".tmp")
         os.replace(args.output + ".tmp", args.output)
     stem = os.path.splitext(args.output)[0]
-    shutil.copyfile(os.path.join(args.run, "loss.csv"), stem + ".loss.csv")
+    with open(os.path.join(args.run, "loss.csv")) as src, open(stem + ".loss.csv", "w") as dst:
+        dst.writelines(line.rstrip("\r\n") + "\n" for line in src if int(line.split(",")[0]) <= ck["step"])
     plot_loss(stem + ".loss.csv", stem + ".loss.png")
     print(f"exported step {ck['step']} to {args.output}")
 
