@@ -16,6 +16,7 @@ Methods (all with 2048 keypoints per image):
   * ``smnn_cv2``: cv2.SIFT_create(nfeatures=2048) with OpenCV's default thresholds, RootSIFT, mutual nearest
     neighbour + Lowe ratio 0.8 (the paper's SMNN);
   * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees.
+The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs.
 """
 from __future__ import annotations
 
@@ -116,6 +117,7 @@ def main():
     spec = PairSpec(size=(640, 480))
 
     rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
+    pair_photo = []  # the photo of each pair, for the per-photo breakdown
     names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")] if args.photos == "heldout" \
         else photos.training_names(args.photo_set)
     for pi, name in enumerate(names):
@@ -124,6 +126,7 @@ def main():
             rng = np.random.default_rng([args.seed, pi, i])
             a, b, h = make_pair(photo, rng, spec)
             tag = f"{name}_{i:03d}"
+            pair_photo.append(name)
             fa, fb = ours.features(tag + "_a", a), ours.features(tag + "_b", b)
             ka, kb = load_file(fa)["keypoints"].astype(np.float64), load_file(fb)["keypoints"].astype(np.float64)
 
@@ -153,6 +156,14 @@ def main():
     result = {"homography": {
         "openglue": {f"{t:.2f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
         "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
+
+    def of_photo(pair_rows, name):
+        return [[v for v, n in zip(col, pair_photo) if n == name] for col in pair_rows]
+
+    result["per_photo"] = {name: {
+        "openglue": {f"{t:.2f}": summarise(*of_photo(rows["openglue"][t], name)) for t in THRESHOLDS},
+        "smnn_cv2": summarise(*of_photo(rows["smnn_cv2"], name)),
+        "smnn_same": summarise(*of_photo(rows["smnn_same"], name))} for name in dict.fromkeys(pair_photo)}
 
     result["weights"] = args.weights
     result["photos"] = args.photos

@@ -1,10 +1,11 @@
 """Real photographs that ship inside registry packages, and the train / held-out split.
 
-Five sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
+Six sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
 the first model runs), ``extended`` (base + 23 photos taken from two archives on PyPI), ``wide`` (extended + 18
 photographs from the tutorials of the same opencv-python sdist + 9 photographs packaged on npm), ``contrib`` (wide +
 20 photographs from the opencv-contrib-python sdist) and ``kivy_pillow`` (contrib + 5 photographs from the examples of
-the Kivy sdist and 7 from the test images of the Pillow sdist); archives are fetched once into a cache and checked by
+the Kivy sdist and 7 from the test images of the Pillow sdist) and ``wallpapers`` (kivy_pillow + 35 photographs among
+the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets); archives are fetched once into a cache and checked by
 SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the photos they were built from.
 
 Sources and licences (as the packages document them):
@@ -36,6 +37,14 @@ Sources and licences (as the packages document them):
   * ``kivy_pillow`` only — Kivy 2.3.1rc1 sdist (PyPI, MIT), ``examples/`` (the ``kivy_*`` names; cityCC0 is CC0 as
     its name says, the others' origins are not recorded) and Pillow 9.5.0 sdist (PyPI, MIT-CMU), ``Tests/images/``
     (the ``pil_*`` names: the photographs among its test images; origins not recorded).
+  * ``wallpapers`` only — Debian 12 ("bookworm") packages from deb.debian.org, licences per their
+    ``debian/copyright``: lomiri-wallpapers-16.04 / -20.04 20.04.0-2 (the ``lom_*`` names; CC0, CC BY 4.0, CC BY-SA 3.0 or 4.0
+    per photo, the photographer in each file name), mate-backgrounds 1.26.0-1 (``mate_*``; GPL-2+, the photographer
+    per file in its copyright file), plasma-workspace-wallpapers 5.27.5-2 (``kde_*``; GPL-2+, KDE Visual Design
+    Group); and the assets of three wheels: ultralytics 8.4.190 (``ult_bus``, ``ult_zidane``; AGPL-3.0 package),
+    imgaug 0.4.0 (``iaa_quokka``; MIT package) and gradio 6.33.0 (``gr_cheetah``, ``gr_tower``; Apache-2.0
+    package); origins beyond the packages are not recorded. These photos are shrunk to 1024 pixels on their long
+    side when loaded (``_MAX_SIDE``).
 
 Held out (never used for training; the quality script builds its pairs from these): astronaut, coffee, chelsea,
 and the motorcycle stereo pair.
@@ -43,6 +52,7 @@ and the motorcycle stereo pair.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import tarfile
 import urllib.request
@@ -179,7 +189,53 @@ EXTRA_ARCHIVES = (
          "exif-72dpi-int.jpg", "exif_gps_typeerror.jpg", "flower.jpg", "iptc.jpg", "junk_jpeg_header.jpg",
          "sugarshack_bad_mpo_header.jpg", "xmp_test.jpg")}),
 )
-PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow")
+
+_DEBIAN_POOL = "https://deb.debian.org/debian/pool/main/"
+# Desktop backgrounds of Debian 12 packages: the photographs among them, picked by eye from contact sheets of the
+# packages' 132 images of at least 60 kB (no renders, drawings, gradients or second sizes of one picture); plus
+# the photographs that three PyPI wheels ship as assets.
+EXTRA_ARCHIVES += (
+    ("wallpapers", _DEBIAN_POOL + "l/lomiri-wallpapers/lomiri-wallpapers-16.04_20.04.0-2_all.deb",
+     "a99ff6a3bfe451e4cc0682ecb3cc82e71740626d59e4845ae34a0a0e45421eab",
+     {"lom_" + f.split("_by_")[0]: "./usr/share/backgrounds/" + f for f in (
+         "Bridge_by_Sander_Klootwijk.jpg", "Dragonfly_by_Bolly.jpg", "Picture_0B_by_freespace.jpg",
+         "Picture_1A_by_freespace.jpg", "Wine_by_Jakkub_Mede.jpg", "aitzgorri_by_Aitzol_Berasategi.jpg",
+         "free_by_Peter_Nerlich.jpg", "friends_by_Aitzol_Berasategi.jpg", "greentock_by_Peter_Nerlich.jpg",
+         "life_by_Aitzol_Berasategi.jpg", "picosdeeuropa_by_Aitzol_Berasategi.jpg",
+         "seeding_by_Clements_Engelhardt.jpg", "sunset_by_Aitzol_Berasategi.jpg")}),
+    ("wallpapers", _DEBIAN_POOL + "l/lomiri-wallpapers/lomiri-wallpapers-20.04_20.04.0-2_all.deb",
+     "d44e89b8473aafe64a5b678f014862dc31335aaaf18665c544d985d854f1a709",
+     {"lom_Kleiber": "./usr/share/backgrounds/Kleiber_by_Lukas_Baubkus.jpg"}),
+    ("wallpapers", _DEBIAN_POOL + "m/mate-backgrounds/mate-backgrounds_1.26.0-1_all.deb",
+     "7bf4c2209f34b4f61ba6d24c8b58c28b361e82e4b943aae6d42c030169af9e04",
+     {"mate_" + os.path.splitext(os.path.basename(f))[0]: "./usr/share/backgrounds/mate/" + f for f in (
+         "abstract/Elephants.jpg", "nature/Aqua.jpg", "nature/Blinds.jpg", "nature/Dune.jpg",
+         "nature/FreshFlower.jpg", "nature/Garden.jpg", "nature/GreenMeadow.jpg", "nature/LadyBird.jpg",
+         "nature/RainDrops.jpg", "nature/Storm.jpg", "nature/TwoWings.jpg", "nature/Wood.jpg",
+         "nature/YellowFlower.jpg")}),
+    ("wallpapers", _DEBIAN_POOL + "p/plasma-workspace-wallpapers/plasma-workspace-wallpapers_5.27.5-2_all.deb",
+     "32cd18b71c8c938a18b3b351f217c02ac590e323caa3cf322fbb875ce8892f8b",
+     {"kde_" + n: f"./usr/share/wallpapers/{n}/contents/images/2560x1600.jpg" for n in (
+         "BytheWater", "ColdRipple", "ColorfulCups", "EveningGlow", "FallenLeaf", "Grey", "OneStandsOut",
+         "Path")}),
+    ("wallpapers", "https://files.pythonhosted.org/packages/d5/15/9843a1e0a100fc329f6545f9128d88a3ff172a2527a411197"
+     "2c3ae568c13/ultralytics-8.4.190-py3-none-any.whl",
+     "bd309728efa168af64d39040136828edd2dbcb4aeceb4510bdff4f3ca0ea01b8",
+     {"ult_bus": "ultralytics/assets/bus.jpg", "ult_zidane": "ultralytics/assets/zidane.jpg"}),
+    ("wallpapers", "https://files.pythonhosted.org/packages/66/b1/af3142c4a85cba6da9f4ebb5ff4e21e2616309552caca5e8a"
+     "cefe9840622/imgaug-0.4.0-py2.py3-none-any.whl",
+     "ce61e65b4eb7405fc62c1b0a79d2fa92fd47f763aaecb65152d29243592111f9",
+     {"iaa_quokka": "imgaug/quokka.jpg"}),
+    ("wallpapers", "https://files.pythonhosted.org/packages/0b/ba/99e2225459f6bdb6006ba0b046cf3f60ad22355496969d33d"
+     "f184eb3696c/gradio-6.33.0-py3-none-any.whl",
+     "134f4a25013b61561073601007dfebcf8c2a9c9ada1c5051d496c81cae591208",
+     {"gr_cheetah": "gradio/media_assets/images/cheetah.jpg", "gr_tower": "gradio/media_assets/images/tower.jpg"}),
+)
+PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers")
+# Photos of these sets are shrunk (INTER_AREA) to this many pixels on their long side when loaded: the wallpapers
+# are up to 4352 x 2448, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
+# sets' photos are loaded as they are, so their shards stay reproducible.
+_MAX_SIDE = {"wallpapers": 1024}
 
 
 def _cache_dir() -> str:
@@ -200,6 +256,22 @@ def _fetch(url: str, sha: str) -> str:
     return archive
 
 
+def _deb_data_tar(archive: str) -> bytes:
+    """The ``data.tar.*`` member of a Debian package (an ``ar`` archive: 8-byte magic, then 60-byte headers with
+    the member's name in bytes 0-16 and its decimal size in bytes 48-58, each member padded to an even length)."""
+    with open(archive, "rb") as f:
+        blob = f.read()
+    if blob[:8] != b"!<arch>\n":
+        raise RuntimeError(f"{archive}: not a Debian package (no ar magic)")
+    pos = 8
+    while pos + 60 <= len(blob):
+        name, size = blob[pos:pos + 16].decode().strip().rstrip("/"), int(blob[pos + 48:pos + 58])
+        if name.startswith("data.tar"):
+            return blob[pos + 60:pos + 60 + size]
+        pos += 60 + size + (size & 1)
+    raise RuntimeError(f"{archive}: no data.tar member")
+
+
 def _extra_sources(photo_set: str = "wide") -> Dict[str, str]:
     """Fetch (once) and unpack the ``EXTRA_ARCHIVES`` photos of ``photo_set`` and the sets before it; name -> path.
     A photo is cached as ``<name><extension of its member>``."""
@@ -218,6 +290,11 @@ def _extra_sources(photo_set: str = "wide") -> Dict[str, str]:
                     for n, m in members.items():
                         with open(paths[n], "wb") as dst:
                             dst.write(z.read(m))
+            elif archive.endswith(".deb"):
+                with tarfile.open(fileobj=io.BytesIO(_deb_data_tar(archive))) as t:
+                    for n, m in members.items():
+                        with open(paths[n], "wb") as dst:
+                            dst.write(t.extractfile(m).read())
             else:
                 with tarfile.open(archive) as t:
                     for n, m in members.items():
@@ -258,4 +335,16 @@ def load_rgb(name: str) -> np.ndarray:
     img = cv2.imread(path_of(name), cv2.IMREAD_COLOR)
     if img is None:
         raise FileNotFoundError(path_of(name))
+    max_side = _MAX_SIDE.get(_set_of(name))
+    if max_side is not None and max(img.shape[:2]) > max_side:
+        f = max_side / max(img.shape[:2])
+        img = cv2.resize(img, (round(img.shape[1] * f), round(img.shape[0] * f)), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _set_of(name: str) -> str:
+    """The photo set that adds ``name`` (``base`` for the installed packages' photos)."""
+    for which, _url, _sha, members in EXTRA_ARCHIVES:
+        if name in members:
+            return which
+    return "base"

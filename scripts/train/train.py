@@ -162,6 +162,10 @@ def main():
     ap.add_argument("--init", default=None,
                     help="safetensors weights to start from when <run> has no checkpoint (e.g. the shipped "
                          "fixtures/models/default.safetensors, to continue training on a fresh machine)")
+    ap.add_argument("--init-step", type=int, default=0,
+                    help="the step the --init weights were taken at: the run counts on from it (so its log and "
+                         "snapshots continue the earlier run's numbering) and the warm-up and decay start there; "
+                         "pass it again when resuming")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -190,15 +194,17 @@ def main():
         if missing:
             raise SystemExit(f"{args.init} lacks {missing[:5]}...: not a model of this configuration")
         model.load_state_dict({k: state[k].to(own[k].dtype) for k in own})
-        print(f"initialised from {args.init} (optimiser state starts fresh)", flush=True)
+        step = args.init_step
+        print(f"initialised from {args.init} at step {step} (optimiser state starts fresh)", flush=True)
     else:
         descriptor_init(model, args.init_gain, args.init_dustbin)
         print(f"descriptor initialisation: gain {args.init_gain}, dustbin {args.init_dustbin}", flush=True)
 
     def lr_at(s):
+        s -= args.init_step
         if s < args.warmup:
             return args.lr * (s + 1) / args.warmup
-        frac = (s - args.warmup) / max(1, args.steps - args.warmup)
+        frac = (s - args.warmup) / max(1, args.steps - args.init_step - args.warmup)
         return args.lr * (args.lr_final / args.lr) ** frac
 
     data, nshards = load_shards(args.data)
