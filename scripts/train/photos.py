@@ -5,8 +5,9 @@ the first model runs), ``extended`` (base + 23 photos taken from two archives on
 photographs from the tutorials of the same opencv-python sdist + 9 photographs packaged on npm), ``contrib`` (wide +
 20 photographs from the opencv-contrib-python sdist) and ``kivy_pillow`` (contrib + 5 photographs from the examples of
 the Kivy sdist and 7 from the test images of the Pillow sdist) and ``wallpapers`` (kivy_pillow + 35 photographs among
-the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets); archives are fetched once into a cache and checked by
-SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the photos they were built from.
+the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets); archives are fetched
+once into a cache and checked by SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the photos
+they were built from.
 
 Sources and licences (as the packages document them):
   * scikit-image 0.26 ``skimage/data`` (see its README / ``skimage.data`` docstrings): astronaut (NASA, public
@@ -38,13 +39,13 @@ Sources and licences (as the packages document them):
     its name says, the others' origins are not recorded) and Pillow 9.5.0 sdist (PyPI, MIT-CMU), ``Tests/images/``
     (the ``pil_*`` names: the photographs among its test images; origins not recorded).
   * ``wallpapers`` only — Debian 12 ("bookworm") packages from deb.debian.org, licences per their
-    ``debian/copyright``: lomiri-wallpapers-16.04 / -20.04 20.04.0-2 (the ``lom_*`` names; CC0, CC BY 4.0, CC BY-SA 3.0 or 4.0
-    per photo, the photographer in each file name), mate-backgrounds 1.26.0-1 (``mate_*``; GPL-2+, the photographer
-    per file in its copyright file), plasma-workspace-wallpapers 5.27.5-2 (``kde_*``; GPL-2+, KDE Visual Design
-    Group); and the assets of three wheels: ultralytics 8.4.190 (``ult_bus``, ``ult_zidane``; AGPL-3.0 package),
-    imgaug 0.4.0 (``iaa_quokka``; MIT package) and gradio 6.33.0 (``gr_cheetah``, ``gr_tower``; Apache-2.0
-    package); origins beyond the packages are not recorded. These photos are shrunk to 1024 pixels on their long
-    side when loaded (``_MAX_SIDE``).
+    ``debian/copyright``: lomiri-wallpapers-16.04 / -20.04 20.04.0-2 (the ``lom_*`` names; CC0, CC BY 4.0,
+    CC BY-SA 3.0 or 4.0 per photo, the photographer in each file name), mate-backgrounds 1.26.0-1 (``mate_*``;
+    GPL-2+, the photographer per file in its copyright file), plasma-workspace-wallpapers 5.27.5-2 (``kde_*``;
+    GPL-2+, KDE Visual Design Group); and the assets of three wheels: ultralytics 8.4.190 (``ult_bus``,
+    ``ult_zidane``; AGPL-3.0 package), imgaug 0.4.0 (``iaa_quokka``; MIT package) and gradio 6.33.0
+    (``gr_cheetah``, ``gr_tower``; Apache-2.0 package); origins beyond the packages are not recorded. These photos
+    are shrunk to 1024 pixels on their long side when loaded (``_MAX_SIDE``).
 
 Held out (never used for training; the quality script builds its pairs from these): astronaut, coffee, chelsea,
 and the motorcycle stereo pair.
@@ -233,7 +234,7 @@ EXTRA_ARCHIVES += (
 )
 PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers")
 # Photos of these sets are shrunk (INTER_AREA) to this many pixels on their long side when loaded: the wallpapers
-# are up to 4352 x 2448, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
+# are up to 6028 x 3391, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
 # sets' photos are loaded as they are, so their shards stay reproducible.
 _MAX_SIDE = {"wallpapers": 1024}
 

@@ -167,6 +167,10 @@ def main():
                          "snapshots continue the earlier run's numbering) and the warm-up and decay start there; "
                          "pass it again when resuming")
     args = ap.parse_args()
+    if args.init_step and not args.init:
+        raise SystemExit("--init-step: only with --init (the step the --init weights were taken at)")
+    if not 0 <= args.init_step < args.steps:
+        raise SystemExit(f"--init-step {args.init_step}: expected 0 <= it < --steps ({args.steps})")
 
     torch.set_num_threads(args.threads)
     os.makedirs(args.run, exist_ok=True)
