@@ -192,9 +192,9 @@ EXTRA_ARCHIVES = (
 )
 
 _DEBIAN_POOL = "https://deb.debian.org/debian/pool/main/"
-# Desktop backgrounds of Debian 12 packages: the photographs among them, picked by eye from contact sheets of the
-# packages' 132 images of at least 60 kB (no renders, drawings, gradients or second sizes of one picture); plus
-# the photographs that three PyPI wheels ship as assets.
+# Desktop backgrounds of Debian 12 packages: the photographs among them, picked by eye from contact sheets of six
+# packages' 127 images of at least 60 kB (no renders, drawings, gradients or second sizes of one picture; the
+# gnome-backgrounds and ukui-wallpapers ones are all renders); plus the photographs three PyPI wheels ship as assets.
 EXTRA_ARCHIVES += (
     ("wallpapers", _DEBIAN_POOL + "l/lomiri-wallpapers/lomiri-wallpapers-16.04_20.04.0-2_all.deb",
      "a99ff6a3bfe451e4cc0682ecb3cc82e71740626d59e4845ae34a0a0e45421eab",
@@ -235,7 +235,7 @@ EXTRA_ARCHIVES += (
 PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers")
 # Photos of these sets are shrunk (INTER_AREA) to this many pixels on their long side when loaded: the wallpapers
 # are up to 6028 x 3391, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
-# sets' photos are loaded as they are, so their shards stay reproducible.
+# sets' photos (at most 2000 px) are loaded as they are, so their shards stay reproducible.
 _MAX_SIDE = {"wallpapers": 1024}
 
 
@@ -291,13 +291,9 @@ def _extra_sources(photo_set: str = "wide") -> Dict[str, str]:
                     for n, m in members.items():
                         with open(paths[n], "wb") as dst:
                             dst.write(z.read(m))
-            elif archive.endswith(".deb"):
-                with tarfile.open(fileobj=io.BytesIO(_deb_data_tar(archive))) as t:
-                    for n, m in members.items():
-                        with open(paths[n], "wb") as dst:
-                            dst.write(t.extractfile(m).read())
-            else:
-                with tarfile.open(archive) as t:
+            else:  # an sdist, or a Debian package's data.tar
+                deb = archive.endswith(".deb")
+                with tarfile.open(fileobj=io.BytesIO(_deb_data_tar(archive))) if deb else tarfile.open(archive) as t:
                     for n, m in members.items():
                         with open(paths[n], "wb") as dst:
                             dst.write(t.extractfile(m).read())
