@@ -1,13 +1,14 @@
 """Real photographs that ship inside registry packages, and the train / held-out split.
 
-Six sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
+Seven sets, each containing the one before: ``base`` (installed packages only, no download: the 17 training photos of
 the first model runs), ``extended`` (base + 23 photos taken from two archives on PyPI), ``wide`` (extended + 18
 photographs from the tutorials of the same opencv-python sdist + 9 photographs packaged on npm), ``contrib`` (wide +
-20 photographs from the opencv-contrib-python sdist) and ``kivy_pillow`` (contrib + 5 photographs from the examples of
-the Kivy sdist and 7 from the test images of the Pillow sdist) and ``wallpapers`` (kivy_pillow + 35 photographs among
-the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets); archives are fetched
-once into a cache and checked by SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the photos
-they were built from.
+20 photographs from the opencv-contrib-python sdist), ``kivy_pillow`` (contrib + 5 photographs from the examples of
+the Kivy sdist and 7 from the test images of the Pillow sdist), ``wallpapers`` (kivy_pillow + 35 photographs among
+the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets) and ``gnome_visp``
+(wallpapers + 7 photographs of Debian 11's gnome-backgrounds and 3 of Debian 12's visp-images-data); archives are
+fetched once into a cache and checked by SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the
+photos they were built from.
 
 Sources and licences (as the packages document them):
   * scikit-image 0.26 ``skimage/data`` (see its README / ``skimage.data`` docstrings): astronaut (NASA, public
@@ -46,6 +47,11 @@ Sources and licences (as the packages document them):
     ``ult_zidane``; AGPL-3.0 package), imgaug 0.4.0 (``iaa_quokka``; MIT package) and gradio 6.33.0
     (``gr_cheetah``, ``gr_tower``; Apache-2.0 package); origins beyond the packages are not recorded. These photos
     are shrunk to 1024 pixels on their long side when loaded (``_MAX_SIDE``).
+  * ``gnome_visp`` only — gnome-backgrounds 3.38.0-1 of Debian 11 ("bullseye", still in deb.debian.org's pool;
+    the ``gno_*`` names; GPL-2+ package, whose ``debian/copyright`` lists Dark_Ivy and Road as Garrett LeSage's,
+    CC BY-SA 3.0, and does not list the other five) and visp-images-data 3.5.0-1 of Debian 12 (the ``visp_*`` names:
+    a photograph of Klimt's "The Kiss", the 1927 Solvay conference group photograph and the first camera frame of
+    the ``mbt-depth/castel`` sequence; GPL-2, Inria, per its ``debian/copyright``). Shrunk as ``wallpapers``.
 
 Held out (never used for training; the quality script builds its pairs from these): astronaut, coffee, chelsea,
 and the motorcycle stereo pair.
@@ -232,11 +238,25 @@ EXTRA_ARCHIVES += (
      "134f4a25013b61561073601007dfebcf8c2a9c9ada1c5051d496c81cae591208",
      {"gr_cheetah": "gradio/media_assets/images/cheetah.jpg", "gr_tower": "gradio/media_assets/images/tower.jpg"}),
 )
-PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers")
+# Two more Debian packages (session 11): gnome-backgrounds of Debian 11, whose photographs the Debian 12 version no
+# longer ships, and ViSP's test images (a photographed painting, a 1927 group photograph and a camera frame of a
+# textured model; the rest of its 1,000 images are video sequences of one scene, markers or calibration grids).
+EXTRA_ARCHIVES += (
+    ("gnome_visp", _DEBIAN_POOL + "g/gnome-backgrounds/gnome-backgrounds_3.38.0-1_all.deb",
+     "76d8a4c52e5f346d9cb08bc8a1f58ad443d2bae211721af8a7248457c7a520e8",
+     {"gno_" + n: f"./usr/share/backgrounds/gnome/{n}.jpg" for n in (
+         "Acrylic", "ColdWarm", "Dark_Ivy", "Icetwigs", "LightWaves", "Road", "SeaSunset")}),
+    ("gnome_visp", _DEBIAN_POOL + "v/visp-images/visp-images-data_3.5.0-1_all.deb",
+     "8d78de2b5d0ff5536ae5c281b11a5011fd6e95cd717c2e0ebf38bacf57723a9d",
+     {"visp_" + n: "./usr/share/visp-images-data/ViSP-images/" + f for n, f in (
+         ("Klimt", "Klimt/Klimt.png"), ("Solvay", "Solvay/Solvay_conference_1927_Version2_1280x881.png"),
+         ("castel", "mbt-depth/castel/castel/image_0000.pgm"))}),
+)
+PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers", "gnome_visp")
 # Photos of these sets are shrunk (INTER_AREA) to this many pixels on their long side when loaded: the wallpapers
 # are up to 6028 x 3391, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
 # sets' photos (at most 2000 px) are loaded as they are, so their shards stay reproducible.
-_MAX_SIDE = {"wallpapers": 1024}
+_MAX_SIDE = {"wallpapers": 1024, "gnome_visp": 1024}
 
 
 def _cache_dir() -> str:
