@@ -268,7 +268,7 @@ def _fetch(url: str, sha: str) -> str:
     photos everywhere."""
     archive = os.path.join(_cache_dir(), os.path.basename(url))
     if not os.path.exists(archive):
-        tmp = archive + ".part"
+        tmp = f"{archive}.{os.getpid()}.part"  # per process: two dataset builders may fetch the same archive at once
         urllib.request.urlretrieve(url, tmp)
         os.replace(tmp, archive)
     digest = hashlib.sha256(open(archive, "rb").read()).hexdigest()
