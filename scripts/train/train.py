@@ -154,6 +154,10 @@ def main():
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--positive-threshold", type=float, default=3.0)
     ap.add_argument("--negative-threshold", type=float, default=5.0)
+    ap.add_argument("--min-keypoints", type=int, default=None,
+                    help="train on the pairs whose two images both have at least this many keypoints (default: the "
+                         "dataset's full --max-keypoints); a batch is cut to the smallest count among its pairs, "
+                         "i.e. to the strongest keypoints, as the extractor orders them by response")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
@@ -169,6 +173,8 @@ def main():
     args = ap.parse_args()
     if args.init_step and not args.init:
         raise SystemExit("--init-step: only with --init (the step the --init weights were taken at)")
+    if args.min_keypoints is not None and args.min_keypoints < 64:
+        raise SystemExit(f"--min-keypoints {args.min_keypoints}: expected at least 64")
     if not 0 <= args.init_step < args.steps:
         raise SystemExit(f"--init-step {args.init_step}: expected 0 <= it < --steps ({args.steps})")
 
@@ -220,14 +226,18 @@ def main():
     t0, seen, run_loss, run_n = time.time(), 0, 0.0, 0
     model.train()
     while step < args.steps:
-        if step % 500 == 0:  # pick up shards the dataset builder added meanwhile
+        if step % 100 == 0:  # pick up shards the dataset builder added meanwhile
             fresh = len(glob.glob(os.path.join(args.data, "shard_*.npz")))
             if fresh > nshards:
                 data, nshards = load_shards(args.data)
                 print(f"reloaded: {len(data['H'])} pairs from {nshards} shards", flush=True)
-        # Pairs whose two images both have the full keypoint count (about 92%), so that a batch
-        # needs no truncation; the rest are left out.
-        full = np.nonzero(np.minimum(data["count0"], data["count1"]) >= data["kpts0"].shape[1])[0]
+        # By default the pairs whose two images both have the full keypoint count (about 92% at 512 keypoints,
+        # 78% at 1024), so that a batch needs no truncation; the rest are left out. A lower --min-keypoints keeps
+        # more of the low-texture photos' pairs, whose images run short of keypoints first.
+        least = data["kpts0"].shape[1] if args.min_keypoints is None else args.min_keypoints
+        full = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
+        if not len(full):
+            raise SystemExit(f"no pair in {args.data} has {least} keypoints in both images (see --min-keypoints)")
         idx = full[rng.integers(len(full), size=args.batch)]
         swap = rng.random(args.batch) < 0.5
         inp, k = batch_inputs(data, idx, swap)
