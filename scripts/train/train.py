@@ -217,7 +217,18 @@ def main():
         frac = (s - args.warmup) / max(1, args.steps - args.init_step - args.warmup)
         return args.lr * (args.lr_final / args.lr) ** frac
 
+    def usable_pairs(data):
+        # By default the pairs whose two images both have the full keypoint count (about 92% at 512 keypoints,
+        # 78% at 1024), so that a batch needs no truncation; the rest are left out. A lower --min-keypoints keeps
+        # more of the low-texture photos' pairs, whose images run short of keypoints first.
+        least = data["kpts0"].shape[1] if args.min_keypoints is None else args.min_keypoints
+        usable = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
+        if not len(usable):
+            raise SystemExit(f"no pair in {args.data} has {least} keypoints in both images (see --min-keypoints)")
+        return usable
+
     data, nshards = load_shards(args.data)
+    usable = usable_pairs(data)
     size = data["size"]
     print(f"{len(data['H'])} pairs from {nshards} shards, size {size}", flush=True)
     log = open(os.path.join(args.run, "loss.csv"), "a", newline="")
@@ -230,15 +241,9 @@ def main():
             fresh = len(glob.glob(os.path.join(args.data, "shard_*.npz")))
             if fresh > nshards:
                 data, nshards = load_shards(args.data)
+                usable = usable_pairs(data)
                 print(f"reloaded: {len(data['H'])} pairs from {nshards} shards", flush=True)
-        # By default the pairs whose two images both have the full keypoint count (about 92% at 512 keypoints,
-        # 78% at 1024), so that a batch needs no truncation; the rest are left out. A lower --min-keypoints keeps
-        # more of the low-texture photos' pairs, whose images run short of keypoints first.
-        least = data["kpts0"].shape[1] if args.min_keypoints is None else args.min_keypoints
-        full = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
-        if not len(full):
-            raise SystemExit(f"no pair in {args.data} has {least} keypoints in both images (see --min-keypoints)")
-        idx = full[rng.integers(len(full), size=args.batch)]
+        idx = usable[rng.integers(len(usable), size=args.batch)]
         swap = rng.random(args.batch) < 0.5
         inp, k = batch_inputs(data, idx, swap)
         if k < 64:
