@@ -263,14 +263,22 @@ def _cache_dir() -> str:
     return os.environ.get("OPENGLUE_PHOTO_CACHE", os.path.expanduser("~/.cache/openglue-photos"))
 
 
+def _write_atomically(path: str, data: bytes) -> None:
+    """Write through a per-process temp file and rename: two dataset builders fetching or unpacking the same
+    archive at the same time must never see (or leave) a half-written file."""
+    tmp = f"{path}.{os.getpid()}.part"
+    with open(tmp, "wb") as dst:
+        dst.write(data)
+    os.replace(tmp, path)
+
+
 def _fetch(url: str, sha: str) -> str:
     """Download ``url`` once into the cache; a file whose SHA-256 differs is an error, so every set is the same
     photos everywhere."""
     archive = os.path.join(_cache_dir(), os.path.basename(url))
     if not os.path.exists(archive):
-        tmp = f"{archive}.{os.getpid()}.part"  # per process: two dataset builders may fetch the same archive at once
-        urllib.request.urlretrieve(url, tmp)
-        os.replace(tmp, archive)
+        with urllib.request.urlopen(url) as response:
+            _write_atomically(archive, response.read())
     digest = hashlib.sha256(open(archive, "rb").read()).hexdigest()
     if digest != sha:
         raise RuntimeError(f"{archive}: sha256 {digest}, expected {sha}; delete it and retry")
@@ -291,15 +299,6 @@ def _deb_data_tar(archive: str) -> bytes:
             return blob[pos + 60:pos + 60 + size]
         pos += 60 + size + (size & 1)
     raise RuntimeError(f"{archive}: no data.tar member")
-
-
-def _write_atomically(path: str, data: bytes) -> None:
-    """Write through a per-process temp file and rename: a second dataset builder unpacking the same archive at
-    the same time must never see (or leave) a half-written photo."""
-    tmp = f"{path}.{os.getpid()}.part"
-    with open(tmp, "wb") as dst:
-        dst.write(data)
-    os.replace(tmp, path)
 
 
 def _extra_sources(photo_set: str = "wide") -> Dict[str, str]:
