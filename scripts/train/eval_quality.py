@@ -16,6 +16,8 @@ Methods (all with 2048 keypoints per image):
   * ``smnn_cv2``: cv2.SIFT_create(nfeatures=2048) with OpenCV's default thresholds, RootSIFT, mutual nearest
     neighbour + Lowe ratio 0.8 (the paper's SMNN);
   * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees.
+``--photos unseen`` makes the same kind of pairs from the 62 validation photos of photos.VALIDATION (never trained
+on; ``--photos train`` uses training photos) for choosing snapshots and thresholds without touching the held-out set.
 The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs.
 """
 from __future__ import annotations
@@ -104,9 +106,10 @@ def main():
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--px", type=float, default=3.0)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--photos", choices=("heldout", "train"), default="heldout",
+    ap.add_argument("--photos", choices=("heldout", "train", "unseen"), default="heldout",
                     help="heldout: the quality measurement; train: a validation set from the training photos "
-                         "(new pairs: other seed and size than training) for choosing the match threshold")
+                         "(new pairs: other seed and size than training) for choosing the match threshold; unseen: "
+                         "the 62 validation photos no run trains on (photos.VALIDATION), for choosing snapshots")
     ap.add_argument("--seed", type=int, default=EVAL_SEED)
     ap.add_argument("--photo-set", choices=photos.PHOTO_SETS, default="extended",
                     help="with --photos train: which training photo set (photos.py)")
@@ -118,8 +121,12 @@ def main():
 
     rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
     pair_photo = []  # the photo of each pair, for the per-photo breakdown
-    names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")] if args.photos == "heldout" \
-        else photos.training_names(args.photo_set)
+    if args.photos == "heldout":
+        names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")]
+    elif args.photos == "unseen":
+        names = photos.validation_names()
+    else:
+        names = photos.training_names(args.photo_set)
     for pi, name in enumerate(names):
         photo = photos.load_rgb(name)
         for i in range(args.pairs_per_photo):

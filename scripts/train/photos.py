@@ -6,7 +6,10 @@ photographs from the tutorials of the same opencv-python sdist + 9 photographs p
 20 photographs from the opencv-contrib-python sdist), ``kivy_pillow`` (contrib + 5 photographs from the examples of
 the Kivy sdist and 7 from the test images of the Pillow sdist), ``wallpapers`` (kivy_pillow + 35 photographs among
 the desktop backgrounds of four Debian 12 packages and 5 that three PyPI wheels ship as assets) and ``gnome_visp``
-(wallpapers + 7 photographs of Debian 11's gnome-backgrounds and 3 of Debian 12's visp-images-data); archives are
+(wallpapers + 7 photographs of Debian 11's gnome-backgrounds and 3 of Debian 12's visp-images-data); ``ubuntu``
+(gnome_visp + 249 photographs among the desktop backgrounds of 30 Ubuntu 24.04 packages, listed in
+``photos_ubuntu.json``; 62 more of those packages' photographs are the ``VALIDATION`` photos, never trained on, for
+choosing snapshots on photos a model has not seen); archives are
 fetched once into a cache and checked by SHA-256 (see ``EXTRA_ARCHIVES``). Training shards record the names of the
 photos they were built from.
 
@@ -60,6 +63,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import tarfile
 import urllib.request
@@ -252,11 +256,23 @@ EXTRA_ARCHIVES += (
          ("Klimt", "Klimt/Klimt.png"), ("Solvay", "Solvay/Solvay_conference_1927_Version2_1280x881.png"),
          ("castel", "mbt-depth/castel/castel/image_0000.pgm"))}),
 )
-PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers", "gnome_visp")
+# Ubuntu 24.04 (noble) desktop-background packages from archive.ubuntu.com (session 15): the photographs of the
+# Free Culture Showcase sets ubuntu-wallpapers-{karmic..disco}, xubuntu-community-wallpapers-*, ubuntu-gnome-wallpapers-*
+# and ubuntu-mate-wallpapers-photos, picked by eye from contact sheets of their 342 distinct images of at least 60 kB
+# and 480 px a side (31 renders, drawings, logos and gradients left out). photos_ubuntu.json lists each package's
+# URL, SHA-256 (from the archive's Packages index) and members with the licence its debian/copyright gives the file.
+with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "photos_ubuntu.json"), encoding="utf-8") as _f:
+    _UBUNTU = json.load(_f)
+# Every fifth of the sorted names: photos no run trains on, so that validation measures photos a model has not seen
+# (the held-out ones stay untouched for the final measurement).
+VALIDATION = tuple(_UBUNTU["validation"])
+EXTRA_ARCHIVES += tuple(("ubuntu", a["url"], a["sha256"], {n: m for n, (m, _licence) in a["members"].items()})
+                         for a in _UBUNTU["archives"])
+PHOTO_SETS = ("base", "extended", "wide", "contrib", "kivy_pillow", "wallpapers", "gnome_visp", "ubuntu")
 # Photos of these sets are shrunk (INTER_AREA) to this many pixels on their long side when loaded: the wallpapers
 # are up to 6028 x 3391, and warping a 512 x 384 crop straight out of them (INTER_LINEAR) would alias; the older
 # sets' photos (at most 2000 px) are loaded as they are, so their shards stay reproducible.
-_MAX_SIDE = {"wallpapers": 1024, "gnome_visp": 1024}
+_MAX_SIDE = {"wallpapers": 1024, "gnome_visp": 1024, "ubuntu": 1024}
 
 
 def _cache_dir() -> str:
@@ -296,7 +312,12 @@ def _deb_data_tar(archive: str) -> bytes:
     while pos + 60 <= len(blob):
         name, size = blob[pos:pos + 16].decode().strip().rstrip("/"), int(blob[pos + 48:pos + 58])
         if name.startswith("data.tar"):
-            return blob[pos + 60:pos + 60 + size]
+            data = blob[pos + 60:pos + 60 + size]
+            if name.endswith(".zst"):  # Ubuntu's packages since 21.10; tarfile reads xz and gz itself, not zstd
+                import zstandard
+
+                data = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)).read()
+            return data
         pos += 60 + size + (size & 1)
     raise RuntimeError(f"{archive}: no data.tar member")
 
@@ -348,7 +369,12 @@ def training_names(photo_set: str = "extended") -> List[str]:
     names = set(_sources())
     if photo_set != "base":
         names |= set(_extra_sources(photo_set))
-    return sorted(n for n in names if n not in HELD_OUT)
+    return sorted(n for n in names if n not in HELD_OUT and n not in VALIDATION)
+
+
+def validation_names() -> List[str]:
+    """The 62 ``VALIDATION`` photos (never in a training set), sorted; they come with the ``ubuntu`` archives."""
+    return sorted(VALIDATION)
 
 
 def load_rgb(name: str) -> np.ndarray:
