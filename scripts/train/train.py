@@ -19,6 +19,8 @@ Optimiser: Adam, linear warm-up then exponential decay, gradient clipping at 10 
 
 Checkpoints ``<run>/checkpoint.pt`` every ``--checkpoint-minutes`` (written to a temp file, then renamed) hold the
 model, optimiser, step and RNG state; rerunning the same command resumes. ``<run>/loss.csv`` logs the loss.
+With ``--snapshots`` each checkpoint is also kept as ``<run>/snap_<step>.pt`` (for choosing a snapshot on validation,
+or for averaging them with ``average.py``).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ import csv
 import glob
 import math
 import os
+import shutil
 import sys
 import time
 
@@ -160,6 +163,8 @@ def main():
                          "i.e. to the strongest keypoints, as the extractor orders them by response")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    ap.add_argument("--snapshots", action="store_true",
+                    help="keep a copy of every checkpoint as <run>/snap_<step>.pt (about 25 MB each at D = 128)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init-gain", type=float, default=35.0, help="descriptor_init gain (fresh runs)")
     ap.add_argument("--init-dustbin", type=float, default=22.0, help="descriptor_init dustbin score (fresh runs)")
@@ -278,6 +283,10 @@ def main():
         if time.time() - last_ckpt > args.checkpoint_minutes * 60 or step == args.steps:
             save_checkpoint(ckpt_path, model, opt, step, rng.bit_generator.state,
                             {"torch_rng": torch.get_rng_state(), "args": vars(args)})
+            if args.snapshots:
+                snap = os.path.join(args.run, f"snap_{step}.pt")
+                shutil.copyfile(ckpt_path, snap + ".tmp")
+                os.replace(snap + ".tmp", snap)
             last_ckpt = time.time()
     log.close()
 
