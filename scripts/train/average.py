@@ -9,8 +9,9 @@ uniform mean over the checkpoints, accumulated in float64 and stored as float32;
 ``num_batches_tracked``) are taken from the last checkpoint, as is ``step``. The checkpoints must come from one
 architecture (the same keys and shapes). Duplicates (the same file twice, or two files of one step) are dropped, so
 each step counts once. ``loss.csv`` of the run of the last checkpoint is copied next to the result, for
-``export.py``'s loss curve. The running BatchNorm statistics are averaged, not recomputed on data: the checkpoints
-averaged here are snapshots of fine-tunes at small learning rates, whose statistics barely move.
+``export.py``'s loss curve. The running BatchNorm statistics are averaged, not recomputed on data as SWA's recipe
+does (across run11's 21 snapshots the running means move by a median 0.07, at most 0.45, of their channel's standard
+deviation; recomputing was not tried).
 """
 from __future__ import annotations
 
