@@ -9,32 +9,92 @@ uniform mean over the checkpoints, accumulated in float64 and stored as float32;
 ``num_batches_tracked``) are taken from the last checkpoint, as is ``step``. The checkpoints must come from one
 architecture (the same keys and shapes). Duplicates (the same file twice, or two files of one step) are dropped, so
 each step counts once. ``loss.csv`` of the run of the last checkpoint is copied next to the result, for
-``export.py``'s loss curve. The running BatchNorm statistics are averaged, not recomputed on data as SWA's recipe
-does (across run11's 21 snapshots the running means move by a median 0.07, at most 0.45, of their channel's standard
-deviation; recomputing was not tried).
+``export.py``'s loss curve.
+
+BatchNorm: by default the running statistics are averaged like the weights (across run11's 21 snapshots the running
+means move by a median 0.07, at most 0.45, of their channel's standard deviation). With ``--recompute-bn DATA`` they
+are instead re-estimated for the averaged weights, as SWA's recipe does: every BatchNorm's running mean and variance
+is reset and accumulated as an equal-weight average (``momentum=None``) over ``--bn-batches`` forward passes in
+training mode, without gradients, on batches of ``train.py``'s shards (the same batch size, keypoint selection and
+pair sampling as training, a fixed seed). Measured on the shipped average of run11's 21 snapshots (100 batches of 4
+pairs at 1024 keypoints from /work/cache/train11, 19 min on the 2 shared cores): the re-estimated means differ from
+the averaged ones by a median 0.002 of their channel's standard deviation and the variances by about 1% (median
+ratio 0.99-1.00 per layer), so for these snapshots averaging the statistics is as good as re-estimating them.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import shutil
+import sys
 
 import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def recompute_batchnorm(state: dict, data_dir: str, train_args: dict, batches: int, seed: int) -> dict:
+    """Re-estimate every BatchNorm's running statistics of ``state`` on training batches (see the module doc)."""
+    import numpy as np
+
+    from train import batch_inputs, load_shards
+    from openglue_reference import OpenGlueReference
+
+    stages = int(train_args.get("stages", 6))
+    batch = int(train_args.get("batch", 4))
+    torch.set_num_threads(int(train_args.get("threads", 2)))
+    model = OpenGlueReference(descriptor_dim=128, heads=4, num_stages=stages, attention="softmax", residual=True,
+                              side_info_method="scale_rotation")
+    model.load_state_dict(state)
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    if not norms:
+        raise SystemExit("--recompute-bn: the model has no BatchNorm layer")
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over all batches, each weighted equally
+    data, nshards = load_shards(data_dir)
+    least = train_args.get("min_keypoints") or data["kpts0"].shape[1]
+    usable = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
+    if not len(usable):
+        raise SystemExit(f"--recompute-bn: no pair in {data_dir} has {least} keypoints in both images")
+    rng = np.random.default_rng(seed)
+    model.train()
+    with torch.no_grad():
+        for _ in range(batches):
+            idx = usable[rng.integers(len(usable), size=batch)]
+            inp, _k = batch_inputs(data, idx, rng.random(batch) < 0.5)
+            model(inp["kpts"][0], inp["kpts"][1], inp["side"][0], inp["side"][1], inp["desc"][0], inp["desc"][1],
+                  data["size"], data["size"])
+    print(f"BatchNorm statistics of {len(norms)} layers re-estimated on {batches} batches of {batch} pairs "
+          f"from {nshards} shards of {data_dir}")
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="run directory to write checkpoint.pt (and loss.csv) into")
     ap.add_argument("checkpoints", nargs="+", help="checkpoint files (train.py's checkpoint.pt / snap_STEP.pt)")
+    ap.add_argument("--recompute-bn", metavar="DATA", default=None,
+                    help="train.py's --data directory: re-estimate the BatchNorm statistics of the average on it")
+    ap.add_argument("--bn-batches", type=int, default=100, help="forward passes for --recompute-bn (default 100)")
+    ap.add_argument("--seed", type=int, default=0, help="pair sampling seed for --recompute-bn")
     args = ap.parse_args()
+    if args.bn_batches < 1:
+        raise SystemExit(f"--bn-batches {args.bn_batches}: expected at least 1")
 
     loaded = {}
+    train_args = None
     for path in args.checkpoints:
+        if not os.path.isfile(path):
+            raise SystemExit(f"{path}: no such checkpoint file")
         ck = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(ck, dict) or "model" not in ck or "step" not in ck:
+            raise SystemExit(f"{path}: not a train.py checkpoint (expected a dict with 'model' and 'step')")
         if ck["step"] in loaded:
             print(f"{path}: step {ck['step']} already included, skipped")
             continue
         loaded[ck["step"]] = (path, ck["model"])
+        train_args = ck.get("args", train_args)
     steps = sorted(loaded)
     first_path, first = loaded[steps[0]]
     total = {k: v.double().clone() if v.is_floating_point() else v.clone() for k, v in first.items()}
@@ -48,6 +108,8 @@ def main():
             else:
                 total[k] = v.clone()
     model = {k: (v / len(steps)).float() if v.is_floating_point() else v for k, v in total.items()}
+    if args.recompute_bn:
+        model = recompute_batchnorm(model, args.recompute_bn, train_args or {}, args.bn_batches, args.seed)
 
     os.makedirs(args.out, exist_ok=True)
     tmp = os.path.join(args.out, "checkpoint.pt.tmp")
