@@ -301,10 +301,10 @@ proptest! {
         for (rr, tt, nc) in &sols {
             // Points within 1e-6 of the horizon triangulate at depths ~1e6: their sign is rounding.
             prop_assume!(x0.iter().all(|x| (nc[0] * x[0] + nc[1] * x[1] + nc[2]).abs() > 1e-6));
-            // Nearer the horizon than that can still be too far for the baseline: rays that
-            // `triangulate_depths` calls parallel (sin² of their angle below 1e-12) have no depth
-            // sign, so no pose passes cheirality on them (seed 16173702273926445287: a twin plane
-            // 9e-6 from a point's ray, depth 1e5 against a baseline of 0.17).
+            // Farther from the horizon than that, a point can still be too far for the baseline:
+            // rays that `triangulate_depths` calls parallel (sin² of their angle below 1e-12) have
+            // no depth sign, so no pose passes cheirality on them (seed 16173702273926445287: a
+            // point 9e-6 from a twin plane's horizon, depth 1e5 against a baseline of 0.17).
             prop_assume!(x0.iter().zip(&x1).all(|(a, b)| pose::triangulate_depths(rr, tt, a, b).is_some()));
             let visible = pose::plane_front_fraction(nc, &x0) == 1.0;
             let cheiral = pose::cheiral_pose_all(&pose::essential_from_rt(rr, tt), &x0, &x1).is_some();

@@ -37,14 +37,11 @@ def recompute_batchnorm(state: dict, data_dir: str, train_args: dict, batches: i
     """Re-estimate every BatchNorm's running statistics of ``state`` on training batches (see the module doc)."""
     import numpy as np
 
-    from train import batch_inputs, load_shards
-    from openglue_reference import OpenGlueReference
+    from train import batch_inputs, build_model, load_shards, usable_pairs
 
-    stages = int(train_args.get("stages", 6))
     batch = int(train_args.get("batch", 4))
     torch.set_num_threads(int(train_args.get("threads", 2)))
-    model = OpenGlueReference(descriptor_dim=128, heads=4, num_stages=stages, attention="softmax", residual=True,
-                              side_info_method="scale_rotation")
+    model = build_model(int(train_args.get("stages", 6)))
     model.load_state_dict(state)
     norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
     if not norms:
@@ -53,10 +50,9 @@ def recompute_batchnorm(state: dict, data_dir: str, train_args: dict, batches: i
         m.reset_running_stats()
         m.momentum = None  # cumulative average over all batches, each weighted equally
     data, nshards = load_shards(data_dir)
-    least = train_args.get("min_keypoints") or data["kpts0"].shape[1]
-    usable = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
+    usable = usable_pairs(data, train_args.get("min_keypoints"))
     if not len(usable):
-        raise SystemExit(f"--recompute-bn: no pair in {data_dir} has {least} keypoints in both images")
+        raise SystemExit(f"--recompute-bn: no pair in {data_dir} has the run's --min-keypoints in both images")
     rng = np.random.default_rng(seed)
     model.train()
     with torch.no_grad():

@@ -119,6 +119,20 @@ def batch_inputs(data, idx, swap, dt=torch.float32):
     return out, k
 
 
+def build_model(stages: int) -> OpenGlueReference:
+    """The trained configuration: D = 128, 4 heads, softmax attention, residual, scale_rotation side info."""
+    return OpenGlueReference(descriptor_dim=128, heads=4, num_stages=stages, attention="softmax", residual=True,
+                             side_info_method="scale_rotation")
+
+
+def usable_pairs(data, min_keypoints=None) -> np.ndarray:
+    """Indices of the pairs whose two images both have at least ``min_keypoints`` keypoints (default: the
+    dataset's full count, so that a batch needs no truncation; about 92% of pairs at 512 keypoints, 78% at 1024).
+    A lower count keeps more of the low-texture photos' pairs, whose images run short of keypoints first."""
+    least = data["kpts0"].shape[1] if min_keypoints is None else min_keypoints
+    return np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
+
+
 def descriptor_init(model: OpenGlueReference, gain: float, dustbin: float) -> None:
     """Start as descriptor matching: every message MLP's last conv and the keypoint encoder's last conv are
     zero (the GNN is the identity, positions are not yet used) and ``linear_proj = gain * I``, so that the
@@ -187,8 +201,7 @@ def main():
     os.makedirs(args.run, exist_ok=True)
     ckpt_path = os.path.join(args.run, "checkpoint.pt")
     torch.manual_seed(args.seed)
-    model = OpenGlueReference(descriptor_dim=128, heads=4, num_stages=args.stages, attention="softmax",
-                              residual=True, side_info_method="scale_rotation")
+    model = build_model(args.stages)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     step = 0
     rng = np.random.default_rng(args.seed)
@@ -222,18 +235,15 @@ def main():
         frac = (s - args.warmup) / max(1, args.steps - args.init_step - args.warmup)
         return args.lr * (args.lr_final / args.lr) ** frac
 
-    def usable_pairs(data):
-        # By default the pairs whose two images both have the full keypoint count (about 92% at 512 keypoints,
-        # 78% at 1024), so that a batch needs no truncation; the rest are left out. A lower --min-keypoints keeps
-        # more of the low-texture photos' pairs, whose images run short of keypoints first.
-        least = data["kpts0"].shape[1] if args.min_keypoints is None else args.min_keypoints
-        usable = np.nonzero(np.minimum(data["count0"], data["count1"]) >= least)[0]
-        if not len(usable):
-            raise SystemExit(f"no pair in {args.data} has {least} keypoints in both images (see --min-keypoints)")
-        return usable
+    def usable_or_exit(data):
+        pairs = usable_pairs(data, args.min_keypoints)
+        if not len(pairs):
+            raise SystemExit(f"no pair in {args.data} has {args.min_keypoints or data['kpts0'].shape[1]} keypoints "
+                             "in both images (see --min-keypoints)")
+        return pairs
 
     data, nshards = load_shards(args.data)
-    usable = usable_pairs(data)
+    usable = usable_or_exit(data)
     size = data["size"]
     print(f"{len(data['H'])} pairs from {nshards} shards, size {size}", flush=True)
     log = open(os.path.join(args.run, "loss.csv"), "a", newline="")
@@ -246,7 +256,7 @@ def main():
             fresh = len(glob.glob(os.path.join(args.data, "shard_*.npz")))
             if fresh > nshards:
                 data, nshards = load_shards(args.data)
-                usable = usable_pairs(data)
+                usable = usable_or_exit(data)
                 print(f"reloaded: {len(data['H'])} pairs from {nshards} shards", flush=True)
         idx = usable[rng.integers(len(usable), size=args.batch)]
         swap = rng.random(args.batch) < 0.5
