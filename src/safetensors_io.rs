@@ -117,6 +117,12 @@ impl OwnedTensor {
 }
 
 /// Serialises tensors (sorted by name, as the format requires) and optional metadata.
+///
+/// The bytes depend only on the tensors and the metadata's contents: the JSON header is written
+/// with its keys (tensor names, `__metadata__` and the metadata's own keys) in sorted order. The
+/// `safetensors` crate writes the metadata map in `HashMap` order, which changes from one process
+/// (and one map) to the next, so one checkpoint converted twice gave files, and weights hashes,
+/// that differed in the header alone.
 pub fn write_safetensors(
     tensors: Vec<(String, OwnedTensor)>,
     metadata: Option<HashMap<String, String>>,
@@ -127,6 +133,28 @@ pub fn write_safetensors(
             .map_err(|e| Error::format("<output>", format!("tensor '{name}': {e}")))?;
         views.push((name.clone(), v));
     }
-    safetensors::tensor::serialize(views, metadata)
-        .map_err(|e| Error::format("<output>", format!("cannot serialise safetensors: {e}")))
+    let bytes = safetensors::tensor::serialize(views, metadata)
+        .map_err(|e| Error::format("<output>", format!("cannot serialise safetensors: {e}")))?;
+    sort_header(bytes)
+}
+
+/// Rewrites a serialised file's JSON header with sorted keys (re-padded with spaces to a multiple
+/// of 8 bytes, as the format's writers do); the tensor bytes and their offsets are unchanged.
+fn sort_header(bytes: Vec<u8>) -> Result<Vec<u8>> {
+    let bad = |e: String| Error::format("<output>", format!("cannot sort the safetensors header: {e}"));
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).map_err(|e| bad(e.to_string()))?;
+    if let Some(meta) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> =
+            serde_json::from_value(meta.take()).map_err(|e| bad(e.to_string()))?;
+        *meta = serde_json::to_value(sorted).map_err(|e| bad(e.to_string()))?;
+    }
+    let mut text = serde_json::to_vec(&header).map_err(|e| bad(e.to_string()))?;
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
