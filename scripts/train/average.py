@@ -20,6 +20,13 @@ pair sampling as training, a fixed seed). Measured on the shipped average of run
 pairs at 1024 keypoints from /work/cache/train11, 19 min on the 2 shared cores): the re-estimated means differ from
 the averaged ones by a median 0.002 of their channel's standard deviation and the variances by about 1% (median
 ratio 0.99-1.00 per layer), so for these snapshots averaging the statistics is as good as re-estimating them.
+
+``--floor-bn-var V`` raises every BatchNorm running variance below V to V (after averaging or re-estimating). About 965
+of the model's 3296 BatchNorm channels barely move on the training batches (running variance below 1e-3), so in eval
+mode they multiply a deviation by up to |gamma| / sqrt(1e-5) = 316 |gamma|; on rare inputs the later run12 weights then
+grow without bound through the GNN and match nothing (model card, session 19). A floor of 1e-4 (797 channels) bounds
+that gain at 95 |gamma|; it cured the one collapsed pair of the 248 unseen validation pairs and scored 398.1 there
+against 396.3 without it.
 """
 from __future__ import annotations
 
@@ -74,9 +81,13 @@ def main():
                     help="train.py's --data directory: re-estimate the BatchNorm statistics of the average on it")
     ap.add_argument("--bn-batches", type=int, default=100, help="forward passes for --recompute-bn (default 100)")
     ap.add_argument("--seed", type=int, default=0, help="pair sampling seed for --recompute-bn")
+    ap.add_argument("--floor-bn-var", metavar="V", type=float, default=None,
+                    help="raise BatchNorm running variances below V to V (see the module doc; 1e-4 measured)")
     args = ap.parse_args()
     if args.bn_batches < 1:
         raise SystemExit(f"--bn-batches {args.bn_batches}: expected at least 1")
+    if args.floor_bn_var is not None and not args.floor_bn_var > 0:
+        raise SystemExit(f"--floor-bn-var {args.floor_bn_var}: expected a positive variance")
 
     loaded = {}
     train_args = None
@@ -106,6 +117,13 @@ def main():
     model = {k: (v / len(steps)).float() if v.is_floating_point() else v for k, v in total.items()}
     if args.recompute_bn:
         model = recompute_batchnorm(model, args.recompute_bn, train_args or {}, args.bn_batches, args.seed)
+    if args.floor_bn_var is not None:
+        raised = 0
+        for k, v in model.items():
+            if k.endswith("running_var"):
+                raised += int((v < args.floor_bn_var).sum())
+                model[k] = v.clamp(min=args.floor_bn_var)
+        print(f"--floor-bn-var {args.floor_bn_var:g}: raised {raised} BatchNorm running variances")
 
     os.makedirs(args.out, exist_ok=True)
     tmp = os.path.join(args.out, "checkpoint.pt.tmp")
