@@ -18,7 +18,8 @@ steps CPU training affords are spent improving on SMNN rather than rediscovering
 Optimiser: Adam, linear warm-up then exponential decay, gradient clipping at 10 (upstream's grad_clip).
 
 Checkpoints ``<run>/checkpoint.pt`` every ``--checkpoint-minutes`` (written to a temp file, then renamed) hold the
-model, optimiser, step and RNG state; rerunning the same command resumes. ``<run>/loss.csv`` logs the loss.
+model, optimiser, step and RNG state; rerunning the same command resumes. ``<run>/loss.csv`` logs the loss; a resume drops its rows past the checkpoint's
+step (those steps are trained again).
 With ``--snapshots`` each checkpoint is also kept as ``<run>/snap_<step>.pt`` (for choosing a snapshot on validation,
 or for averaging them with ``average.py``).
 """
@@ -159,6 +160,22 @@ def save_checkpoint(path, model, opt, step, rng_state, extra):
     os.replace(tmp, path)
 
 
+def trim_loss_log(path, step):
+    """Drop the rows of ``path`` logged after ``step``: after a resume from the checkpoint of ``step`` those steps are
+    trained again, and the rows of the lost attempt would give the curve two values for one step (rewritten through a
+    temp file, then renamed, as the checkpoint is)."""
+    if not os.path.exists(path):
+        return 0
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = [r for r in rows if not (r and r[0].isdigit() and int(r[0]) > step)]
+    if len(kept) < len(rows):
+        with open(path + ".tmp", "w", newline="") as f:
+            csv.writer(f).writerows(kept)
+        os.replace(path + ".tmp", path)
+    return len(rows) - len(kept)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
@@ -212,7 +229,8 @@ def main():
         step = ck["step"]
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed at step {step}", flush=True)
+        dropped = trim_loss_log(os.path.join(args.run, "loss.csv"), step)
+        print(f"resumed at step {step}" + (f" ({dropped} loss rows after it dropped)" if dropped else ""), flush=True)
     elif args.init:
         from safetensors.torch import load_file
 
