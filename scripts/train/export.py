@@ -3,7 +3,7 @@
     python scripts/train/export.py --run /work/cache/run1 --binary target/release/openglue \
         --output fixtures/models/default.safetensors
 
-Also writes ``<output stem>.loss.csv`` (the run's loss curve up to the exported checkpoint's step; a run warm-started
+Also writes ``<output stem>.loss.csv`` (the run's loss curve up to the exported checkpoint's step, one row per step; a run warm-started
 from another run's checkpoint carries that run's rows at the head of its ``loss.csv``) next to the model, and prints
 the training step.
 """
@@ -60,8 +60,13 @@ def main():
         shutil.copyfile(out_tmp, args.output + ".tmp")
         os.replace(args.output + ".tmp", args.output)
     stem = os.path.splitext(args.output)[0]
-    with open(os.path.join(args.run, "loss.csv")) as src, open(stem + ".loss.csv", "w") as dst:
-        dst.writelines(line.rstrip("\r\n") + "\n" for line in src if int(line.split(",")[0]) <= ck["step"])
+    with open(os.path.join(args.run, "loss.csv")) as src:
+        rows = [line.rstrip("\r\n") for line in src if int(line.split(",")[0]) <= ck["step"]]
+    # A step logged twice is a resume's: the earlier row is the lost attempt's (train.py trims those since session
+    # 22; older logs still hold them), the later one is on the path to the exported weights.
+    last = {row.split(",")[0]: i for i, row in enumerate(rows)}
+    with open(stem + ".loss.csv", "w") as dst:
+        dst.writelines(row + "\n" for i, row in enumerate(rows) if last[row.split(",")[0]] == i)
     plot_loss(stem + ".loss.csv", stem + ".loss.png")
     print(f"exported step {ck['step']} to {args.output}")
 
