@@ -291,7 +291,9 @@ fn bad_images_are_clear_errors_and_keep_existing_outputs() {
     fails_naming(&run_match(&tiny, &good, &[], &out), "tiny.png");
     fails_naming(&run_match(&good, &good, &["--max-pixels", "1000"], &out), "coffee_a.jpg");
     fails_naming(&run_match(&good, &good, &["--geometry", "essential"], &out), "--k0");
-    fails_naming(&run_match(&good, &good, &["--k0", "1,1,0"], &out), "--k0");
+    // A malformed value is named as such, even without its partner flag.
+    fails_naming(&run_match(&good, &good, &["--k0", "1,1,0"], &out), "expected fx,fy,cx,cy");
+    fails_naming(&run_match(&good, &good, &["--k0", "500,500,320,240"], &out), "must be given together");
     assert_eq!(std::fs::read(&out).unwrap(), b"users data", "a failing run must not touch the output");
     // An output that names an input is refused, the input kept.
     let copy = d.join("copy.jpg");

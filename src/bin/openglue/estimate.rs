@@ -33,6 +33,7 @@ use openglue::Error;
 use serde::Serialize;
 
 use crate::common::{check_outputs, read, write_atomic};
+use crate::pipeline::parse_k;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum ModelArg {
@@ -76,15 +77,6 @@ pub struct EstimateArgs {
     /// Output JSON.
     #[arg(long, short)]
     output: PathBuf,
-}
-
-fn parse_k(s: &str, flag: &str) -> Result<Mat3, Error> {
-    let v: Vec<&str> = s.split(',').map(str::trim).collect();
-    let nums: Option<Vec<f64>> = v.iter().map(|x| x.parse::<f64>().ok().filter(|f| f.is_finite())).collect();
-    match nums {
-        Some(n) if n.len() == 4 && n[0] > 0.0 && n[1] > 0.0 => Ok(magsac::intrinsics(n[0], n[1], n[2], n[3])),
-        _ => Err(Error::invalid(flag, format!("'{s}', expected fx,fy,cx,cy (four finite numbers, fx, fy > 0)"))),
-    }
 }
 
 /// Parses the correspondence CSV (see the module documentation).

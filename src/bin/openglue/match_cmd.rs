@@ -56,8 +56,11 @@ pub fn geometry_settings(
     threshold: f64,
     seed: u64,
 ) -> Result<GeometrySettings, Error> {
+    // A malformed value is reported before the pairing rule: the user fixes what they typed first.
+    let k0 = k0.map(|a| parse_k(a, "--k0")).transpose()?;
+    let k1 = k1.map(|b| parse_k(b, "--k1")).transpose()?;
     let k = match (k0, k1) {
-        (Some(a), Some(b)) => Some((parse_k(a, "--k0")?, parse_k(b, "--k1")?)),
+        (Some(a), Some(b)) => Some((a, b)),
         (None, None) => None,
         _ => return Err(Error::invalid("arguments", "--k0 and --k1 must be given together")),
     };
