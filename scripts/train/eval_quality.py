@@ -18,7 +18,9 @@ Methods (all with 2048 keypoints per image):
   * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees.
 ``--photos unseen`` makes the same kind of pairs from the 62 validation photos of photos.VALIDATION (never trained
 on; ``--photos train`` uses training photos) for choosing snapshots and thresholds without touching the held-out set.
-The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs.
+The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs; each has
+``openglue_at_95``, the figure the goal is stated in: correct matches per pair at 95% precision, interpolated between
+the two thresholds of the sweep that straddle it, with its threshold and its ratio to ``smnn_same``.
 """
 from __future__ import annotations
 
@@ -97,6 +99,35 @@ def summarise(correct, total):
             "precision": float(correct.sum() / max(total.sum(), 1))}
 
 
+def at_precision(curve, target=0.95):
+    """The headline figure: correct matches per pair where the precision of a threshold sweep reaches ``target``.
+
+    curve: {"0.00": summary, "0.05": summary, ...} as ``summarise`` writes them. Between the last threshold below
+    ``target`` and the next one, the correct count and the threshold are interpolated linearly in the precision.
+    Returns {"correct_per_pair", "threshold"}: the lowest threshold's when its precision already reaches ``target``,
+    None when no threshold of the sweep reaches it.
+    """
+    ts = sorted(curve, key=float)
+    if curve[ts[0]]["precision"] >= target:  # every match of the sweep's lowest threshold is already precise enough
+        return {"correct_per_pair": curve[ts[0]]["correct_per_pair"], "threshold": float(ts[0])}
+    for lo, hi in zip(ts, ts[1:]):
+        p_lo, p_hi = curve[lo]["precision"], curve[hi]["precision"]
+        if p_lo < target <= p_hi:
+            f = (target - p_lo) / (p_hi - p_lo)
+            c_lo, c_hi = curve[lo]["correct_per_pair"], curve[hi]["correct_per_pair"]
+            return {"correct_per_pair": c_lo + f * (c_hi - c_lo), "threshold": float(lo) + f * (float(hi) - float(lo))}
+    return None
+
+
+def headline(block):
+    """Adds ``openglue_at_95`` (see at_precision) and its ratio to SMNN on the same features to a result block."""
+    at = at_precision(block["openglue"])
+    if at is not None:
+        at["ratio_to_smnn_same"] = at["correct_per_pair"] / max(block["smnn_same"]["correct_per_pair"], 1e-12)
+    block["openglue_at_95"] = at
+    return block
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--binary", default="target/release/openglue")
@@ -163,14 +194,15 @@ def main():
     result = {"homography": {
         "openglue": {f"{t:.2f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
         "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
+    headline(result["homography"])
 
     def of_photo(pair_rows, name):
         return [[v for v, n in zip(col, pair_photo) if n == name] for col in pair_rows]
 
-    result["per_photo"] = {name: {
+    result["per_photo"] = {name: headline({
         "openglue": {f"{t:.2f}": summarise(*of_photo(rows["openglue"][t], name)) for t in THRESHOLDS},
         "smnn_cv2": summarise(*of_photo(rows["smnn_cv2"], name)),
-        "smnn_same": summarise(*of_photo(rows["smnn_same"], name))} for name in dict.fromkeys(pair_photo)}
+        "smnn_same": summarise(*of_photo(rows["smnn_same"], name))}) for name in dict.fromkeys(pair_photo)}
 
     result["weights"] = args.weights
     result["photos"] = args.photos
