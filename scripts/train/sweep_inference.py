@@ -1,0 +1,166 @@
+"""Inference-side settings of a trained model, measured on validation pairs: are the shipped ones the best?
+
+    python scripts/train/sweep_inference.py --weights fixtures/models/default.safetensors --work /tmp/og-sweep \
+        --photos unseen --seed 99 --pairs-per-photo 2
+
+Everything after the network can be changed without training: the Sinkhorn iteration count and regularisation
+(``sinkhorn_iters``, ``sinkhorn_reg`` of the stored config), an offset added to the learned dustbin score, and the
+confidence that the match threshold is applied to. For each pair of eval_quality.py's kind (the same pairs for the
+same ``--photos``/``--seed``/``--pairs-per-photo``; features from the Rust binary, cached in ``--work``) this script
+runs the network once (the PyTorch reference, float32), then every variant below on its scores (float64), and prints
+each variant's correct matches per pair at 95% precision (eval_quality.at_precision on a 0.01 threshold grid) with
+its ratio to SMNN on the same features. Choose on ``unseen`` (or ``train``) photos, never on the held-out ones.
+
+Confidence rules (all on the mutual argmax of the inner log assignment, as `openglue match-features` extracts):
+  * ``p``: exp(log_assignment[i, j]), the shipped rule (OpenGlue's);
+  * ``margin``: p minus the larger of the second-best p in row i and in column j;
+  * ``share``: p times the smaller of p's shares of row i's and column j's inner mass (the dustbins left out).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import torch
+from safetensors.numpy import load_file
+from safetensors.torch import load_file as load_tensors
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, ".."))
+import photos  # noqa: E402
+from eval_quality import at_precision, smnn, summarise  # noqa: E402
+from homography_pairs import PairSpec, make_pair, project  # noqa: E402
+from openglue_reference import side_info_from_features, sinkhorn_log_assignment  # noqa: E402
+from train import build_model  # noqa: E402
+
+# name -> (sinkhorn iterations, reg, dustbin offset, confidence rule); "shipped" is what the binary computes
+VARIANTS = {
+    "shipped": (20, 1.0, 0.0, "p"),
+    "iters 50": (50, 1.0, 0.0, "p"),
+    "iters 100": (100, 1.0, 0.0, "p"),
+    "reg 0.8": (20, 0.8, 0.0, "p"),
+    "reg 1.25": (20, 1.25, 0.0, "p"),
+    "dustbin -1": (20, 1.0, -1.0, "p"),
+    "dustbin +1": (20, 1.0, 1.0, "p"),
+    "margin": (20, 1.0, 0.0, "margin"),
+    "share": (20, 1.0, 0.0, "share"),
+}
+GRID = tuple(round(0.01 * i, 2) for i in range(100))
+
+
+def mutual_matches(log_assignment: torch.Tensor, rule: str):
+    """(M+1, N+1) log assignment -> indices i (K,), j (K,) of the mutual argmax pairs and their confidence (K,)."""
+    m, n = log_assignment.shape[0] - 1, log_assignment.shape[1] - 1
+    inner = log_assignment[:m, :n]
+    best, j_of_i = inner.max(1)
+    i_of_j = inner.max(0).indices
+    rows = torch.arange(m)
+    mutual = i_of_j[j_of_i] == rows
+    p = best.exp()
+    if rule == "margin":
+        prob = inner.exp()
+        second_row = prob.topk(2, dim=1).values[:, 1]
+        second_col = prob.topk(2, dim=0).values[1, j_of_i]
+        conf = p - torch.maximum(second_row, second_col)
+    elif rule == "share":
+        prob = inner.exp()
+        row_mass, col_mass = prob.sum(1), prob.sum(0)[j_of_i]
+        conf = p * torch.minimum(p / row_mass.clamp_min(1e-300), p / col_mass.clamp_min(1e-300))
+    else:
+        conf = p
+    return rows[mutual].numpy(), j_of_i[mutual].numpy(), conf[mutual].numpy()
+
+
+def network_inputs(f):
+    lafs = torch.from_numpy(f["lafs"]).float()[None]
+    side = side_info_from_features(lafs, torch.from_numpy(f["responses"]).float()[None], "scale_rotation")
+    return lafs[..., :, 2], side, torch.from_numpy(f["descriptors"]).float()[None], tuple(int(v) for v in f["image_size"])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--binary", default="target/release/openglue")
+    ap.add_argument("--weights", default="fixtures/models/default.safetensors")
+    ap.add_argument("--stages", type=int, default=6)
+    ap.add_argument("--work", default="/tmp/og-sweep")
+    ap.add_argument("--photos", choices=("unseen", "train"), default="unseen")
+    ap.add_argument("--photo-set", choices=photos.PHOTO_SETS, default="extended")
+    ap.add_argument("--seed", type=int, default=99)
+    ap.add_argument("--pairs-per-photo", type=int, default=2)
+    ap.add_argument("--max-photos", type=int, default=None, help="only the first N photos (a quick check)")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.work, exist_ok=True)
+
+    model = build_model(args.stages)
+    model.load_state_dict({k: v.float() for k, v in load_tensors(args.weights).items()})
+    model.eval()
+
+    def features(tag, img):
+        image, feats = os.path.join(args.work, tag + ".png"), os.path.join(args.work, tag + ".safetensors")
+        if not os.path.exists(feats):
+            cv2.imwrite(image, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            subprocess.run([args.binary, "extract", image, "--features", "sift-opencv", "--max-keypoints", "2048",
+                            "--output", feats], check=True, stdout=subprocess.DEVNULL)
+        return load_file(feats)
+
+    names = photos.validation_names() if args.photos == "unseen" else photos.training_names(args.photo_set)
+    names = names[:args.max_photos]
+    spec = PairSpec(size=(640, 480))
+    counts = {v: {t: ([], []) for t in GRID} for v in VARIANTS}
+    smnn_rows = ([], [])
+    t0 = time.time()
+    for pi, name in enumerate(names):
+        photo = photos.load_rgb(name)
+        for k in range(args.pairs_per_photo):
+            a, b, h = make_pair(photo, np.random.default_rng([args.seed, pi, k]), spec)
+            tag = f"{name}_{k:03d}"
+            fa, fb = features(tag + "_a", a), features(tag + "_b", b)
+            ka, kb = fa["keypoints"].astype(np.float64), fb["keypoints"].astype(np.float64)
+
+            def correct(i, j):
+                return np.linalg.norm(project(h, ka[i]) - kb[j], axis=1) <= 3.0
+
+            ms = smnn(fa["descriptors"].astype(np.float64), fb["descriptors"].astype(np.float64))
+            smnn_rows[0].append(int(correct(ms[:, 0], ms[:, 1]).sum()))
+            smnn_rows[1].append(len(ms))
+            if len(ka) == 0 or len(kb) == 0:
+                for v in VARIANTS:
+                    for t in GRID:
+                        counts[v][t][0].append(0)
+                        counts[v][t][1].append(0)
+                continue
+            with torch.no_grad():
+                (k0, s0, d0, z0), (k1, s1, d1, z1) = network_inputs(fa), network_inputs(fb)
+                scores = model.scores(k0, k1, s0, s1, d0, d1, z0, z1).double()
+                for v, (iters, reg, offset, rule) in VARIANTS.items():
+                    la = sinkhorn_log_assignment(scores, model.dustbin_score.double() + offset, iters, reg)[0]
+                    i, j, conf = mutual_matches(la, rule)
+                    good = correct(i, j)
+                    for t in GRID:
+                        keep = conf > t
+                        counts[v][t][0].append(int(good[keep].sum()))
+                        counts[v][t][1].append(int(keep.sum()))
+        print(f"{pi + 1}/{len(names)} photos, {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+
+    base = summarise(*smnn_rows)
+    print(f"{len(smnn_rows[0])} pairs; SMNN on the same features: {base['correct_per_pair']:.1f} correct per pair at "
+          f"{100 * base['precision']:.1f}% precision")
+    for v in VARIANTS:
+        at = at_precision({f"{t:.2f}": summarise(*counts[v][t]) for t in GRID})
+        if at is None:
+            print(f"{v:12s} never reaches 95% precision")
+        else:
+            print(f"{v:12s} {at['correct_per_pair']:7.1f} at threshold {at['threshold']:.3f}  "
+                  f"{at['correct_per_pair'] / max(base['correct_per_pair'], 1e-12):.4f}x SMNN")
+
+
+if __name__ == "__main__":
+    main()
