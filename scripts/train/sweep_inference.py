@@ -95,7 +95,13 @@ def main():
     ap.add_argument("--pairs-per-photo", type=int, default=2)
     ap.add_argument("--max-photos", type=int, default=None, help="only the first N photos (a quick check)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="comma-separated names from VARIANTS (default all); 'shipped' alone scores a model cheaply")
     args = ap.parse_args()
+    chosen = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in chosen if v not in VARIANTS]
+    if unknown or not chosen:
+        raise SystemExit(f"--variants {args.variants!r}: unknown {unknown}; expected names from {list(VARIANTS)}")
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
 
@@ -114,7 +120,7 @@ def main():
     names = photos.validation_names() if args.photos == "unseen" else photos.training_names(args.photo_set)
     names = names[:args.max_photos]
     spec = PairSpec(size=(640, 480))
-    counts = {v: {t: ([], []) for t in GRID} for v in VARIANTS}
+    counts = {v: {t: ([], []) for t in GRID} for v in chosen}
     smnn_rows = ([], [])
     t0 = time.time()
     for pi, name in enumerate(names):
@@ -132,7 +138,7 @@ def main():
             smnn_rows[0].append(int(correct(ms[:, 0], ms[:, 1]).sum()))
             smnn_rows[1].append(len(ms))
             if len(ka) == 0 or len(kb) == 0:
-                for v in VARIANTS:
+                for v in chosen:
                     for t in GRID:
                         counts[v][t][0].append(0)
                         counts[v][t][1].append(0)
@@ -140,7 +146,8 @@ def main():
             with torch.no_grad():
                 (k0, s0, d0, z0), (k1, s1, d1, z1) = network_inputs(fa), network_inputs(fb)
                 scores = model.scores(k0, k1, s0, s1, d0, d1, z0, z1).double()
-                for v, (iters, reg, offset, rule) in VARIANTS.items():
+                for v in chosen:
+                    iters, reg, offset, rule = VARIANTS[v]
                     la = sinkhorn_log_assignment(scores, model.dustbin_score.double() + offset, iters, reg)[0]
                     i, j, conf = mutual_matches(la, rule)
                     good = correct(i, j)
@@ -153,7 +160,7 @@ def main():
     base = summarise(*smnn_rows)
     print(f"{len(smnn_rows[0])} pairs; SMNN on the same features: {base['correct_per_pair']:.1f} correct per pair at "
           f"{100 * base['precision']:.1f}% precision")
-    for v in VARIANTS:
+    for v in chosen:
         at = at_precision({f"{t:.2f}": summarise(*counts[v][t]) for t in GRID})
         if at is None:
             print(f"{v:12s} never reaches 95% precision")
