@@ -378,19 +378,19 @@ class OpenGlueReference(nn.Module):
             s = self.scores(kpts0, kpts1, side0, side1, desc0, desc1, size0, size1)
         return sinkhorn_log_assignment(s, self.dustbin_score, self.sinkhorn_iters, self.sinkhorn_reg)
 
+    def inputs(self, feats: Dict[str, torch.Tensor]):
+        """One unbatched features dict (see ``match``) -> (kpts (1, N, 2), side info (1, N, S), descriptors (1, N, D),
+        image size (W, H)), the per-image arguments of ``scores``/``forward``, in the model's dtype."""
+        dt = self.linear_proj.weight.dtype
+        lafs = feats["lafs"].to(dt)[None]
+        side = side_info_from_features(lafs, feats["responses"].to(dt)[None], self.side_info_method, self.log_response)
+        return lafs[..., :, 2], side, feats["descriptors"].to(dt)[None], tuple(int(v) for v in feats["image_size"])
+
     def match(self, feats0: Dict[str, torch.Tensor], feats1: Dict[str, torch.Tensor],
               threshold: float = 0.2) -> Dict[str, torch.Tensor]:
         """Features dicts (unbatched: lafs (N,2,3), responses (N,), descriptors (N,D), image_size [W,H])
         -> log_assignment, matches0/1, matching_scores0/1.  Computes in the model's dtype."""
-        dt = self.linear_proj.weight.dtype
-        inputs = []
-        for f in (feats0, feats1):
-            lafs = f["lafs"].to(dt)[None]
-            side = side_info_from_features(lafs, f["responses"].to(dt)[None], self.side_info_method,
-                                           self.log_response)
-            inputs.append((lafs[..., :, 2], side, f["descriptors"].to(dt)[None],
-                           tuple(int(v) for v in f["image_size"])))
-        (k0, s0, d0, z0), (k1, s1, d1, z1) = inputs
+        (k0, s0, d0, z0), (k1, s1, d1, z1) = self.inputs(feats0), self.inputs(feats1)
         la = self.forward(k0, k1, s0, s1, d0, d1, z0, z1)[0]
         m0, sc0, m1, sc1 = extract_matches(la, threshold)
         return {"log_assignment": la, "matches0": m0, "matching_scores0": sc0,

@@ -102,8 +102,9 @@ def summarise(correct, total):
 def at_precision(curve, target=0.95):
     """The headline figure: correct matches per pair where the precision of a threshold sweep reaches ``target``.
 
-    curve: {"0.00": summary, "0.05": summary, ...} as ``summarise`` writes them. Between the last threshold below
-    ``target`` and the next one, the correct count and the threshold are interpolated linearly in the precision.
+    curve: {"0.00": summary, "0.05": summary, ...} as ``summarise`` writes them. Between the first two consecutive
+    thresholds whose precisions straddle ``target``, the correct count and the threshold are interpolated linearly in
+    the precision.
     Returns {"correct_per_pair", "threshold"}: the lowest threshold's when its precision already reaches ``target``,
     None when no threshold of the sweep reaches it.
     """

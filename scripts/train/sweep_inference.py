@@ -20,11 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import time
 
-import cv2
 import numpy as np
 import torch
 from safetensors.numpy import load_file
@@ -34,9 +32,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, ".."))
 import photos  # noqa: E402
-from eval_quality import at_precision, smnn, summarise  # noqa: E402
+from eval_quality import Ours, at_precision, smnn, summarise  # noqa: E402
 from homography_pairs import PairSpec, make_pair, project  # noqa: E402
-from openglue_reference import side_info_from_features, sinkhorn_log_assignment  # noqa: E402
+from openglue_reference import extract_matches, sinkhorn_log_assignment  # noqa: E402
 from train import build_model  # noqa: E402
 
 # name -> (sinkhorn iterations, reg, dustbin offset, confidence rule); "shipped" is what the binary computes
@@ -54,33 +52,22 @@ VARIANTS = {
 GRID = tuple(round(0.01 * i, 2) for i in range(100))
 
 
-def mutual_matches(log_assignment: torch.Tensor, rule: str):
-    """(M+1, N+1) log assignment -> indices i (K,), j (K,) of the mutual argmax pairs and their confidence (K,)."""
-    m, n = log_assignment.shape[0] - 1, log_assignment.shape[1] - 1
-    inner = log_assignment[:m, :n]
-    best, j_of_i = inner.max(1)
-    i_of_j = inner.max(0).indices
-    rows = torch.arange(m)
-    mutual = i_of_j[j_of_i] == rows
-    p = best.exp()
-    if rule == "margin":
-        prob = inner.exp()
-        second_row = prob.topk(2, dim=1).values[:, 1]
-        second_col = prob.topk(2, dim=0).values[1, j_of_i]
-        conf = p - torch.maximum(second_row, second_col)
-    elif rule == "share":
-        prob = inner.exp()
-        row_mass, col_mass = prob.sum(1), prob.sum(0)[j_of_i]
-        conf = p * torch.minimum(p / row_mass.clamp_min(1e-300), p / col_mass.clamp_min(1e-300))
-    else:
-        conf = p
-    return rows[mutual].numpy(), j_of_i[mutual].numpy(), conf[mutual].numpy()
-
-
-def network_inputs(f):
-    lafs = torch.from_numpy(f["lafs"]).float()[None]
-    side = side_info_from_features(lafs, torch.from_numpy(f["responses"]).float()[None], "scale_rotation")
-    return lafs[..., :, 2], side, torch.from_numpy(f["descriptors"]).float()[None], tuple(int(v) for v in f["image_size"])
+def confident_matches(log_assignment: torch.Tensor, rule: str):
+    """(M+1, N+1) log assignment -> indices i (K,), j (K,) of the mutual argmax pairs (the reference's
+    extract_matches, as `openglue match-features` extracts them) and their confidence (K,) under ``rule``."""
+    m0, p0, _, _ = extract_matches(log_assignment, threshold=0.0)
+    i = torch.nonzero(m0 >= 0).squeeze(1)
+    j, p = m0[i], p0[i]
+    if rule != "p":
+        prob = log_assignment[:-1, :-1].exp()
+        if rule == "margin":
+            second_row = prob.topk(2, dim=1).values[i, 1]
+            second_col = prob.topk(2, dim=0).values[1, j]
+            p = p - torch.maximum(second_row, second_col)
+        else:  # share
+            row_mass, col_mass = prob.sum(1)[i], prob.sum(0)[j]
+            p = p * torch.minimum(p / row_mass.clamp_min(1e-300), p / col_mass.clamp_min(1e-300))
+    return i.numpy(), j.numpy(), p.numpy()
 
 
 def main():
@@ -109,13 +96,13 @@ def main():
     model.load_state_dict({k: v.float() for k, v in load_tensors(args.weights).items()})
     model.eval()
 
-    def features(tag, img):
-        image, feats = os.path.join(args.work, tag + ".png"), os.path.join(args.work, tag + ".safetensors")
-        if not os.path.exists(feats):
-            cv2.imwrite(image, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            subprocess.run([args.binary, "extract", image, "--features", "sift-opencv", "--max-keypoints", "2048",
-                            "--output", feats], check=True, stdout=subprocess.DEVNULL)
-        return load_file(feats)
+    extractor = Ours(args.binary, args.weights, args.work, 2048)
+
+    def features(tag, img):  # cached: features do not depend on the weights, so one --work serves every model
+        path = os.path.join(args.work, tag + ".safetensors")
+        if not os.path.exists(path):
+            extractor.features(tag, img)
+        return load_file(path)
 
     names = photos.validation_names() if args.photos == "unseen" else photos.training_names(args.photo_set)
     names = names[:args.max_photos]
@@ -144,12 +131,13 @@ def main():
                         counts[v][t][1].append(0)
                 continue
             with torch.no_grad():
-                (k0, s0, d0, z0), (k1, s1, d1, z1) = network_inputs(fa), network_inputs(fb)
+                (k0, s0, d0, z0), (k1, s1, d1, z1) = [model.inputs({k: torch.from_numpy(v) for k, v in f.items()})
+                                                      for f in (fa, fb)]
                 scores = model.scores(k0, k1, s0, s1, d0, d1, z0, z1).double()
                 for v in chosen:
                     iters, reg, offset, rule = VARIANTS[v]
                     la = sinkhorn_log_assignment(scores, model.dustbin_score.double() + offset, iters, reg)[0]
-                    i, j, conf = mutual_matches(la, rule)
+                    i, j, conf = confident_matches(la, rule)
                     good = correct(i, j)
                     for t in GRID:
                         keep = conf > t
