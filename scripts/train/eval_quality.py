@@ -21,6 +21,10 @@ on; ``--photos train`` uses training photos) for choosing snapshots and threshol
 The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs; each has
 ``openglue_at_95``, the figure the goal is stated in: correct matches per pair at 95% precision, interpolated between
 the two thresholds of the sweep that straddle it, with its threshold and its ratio to ``smnn_same``.
+``--verify`` adds ``homography_verified`` (and ``stereo_motorcycle_verified``): the same counts after every method's
+matches went through this project's MAGSAC++ (`openglue estimate`, a homography for the homography pairs, a
+fundamental matrix for the stereo pair, inlier threshold ``--verify-px``), keeping its inliers only, as
+`openglue match --geometry ...` marks them; the model's matches are verified at every threshold of the sweep.
 """
 from __future__ import annotations
 
@@ -93,6 +97,21 @@ class Ours:
         return np.stack([i, m0[i]], 1), sc[i]
 
 
+def verify(binary, work, tag, k0, k1, m, px, model="homography"):
+    """Geometric verification as `openglue match --geometry MODEL` applies it: MAGSAC++ (this project's,
+    `openglue estimate MODEL`, seed 0) on the matched keypoints k0[m[:, 0]] -> k1[m[:, 1]] (pixels) with inlier
+    threshold ``px`` (transfer error for a homography, Sampson distance for a fundamental matrix) -> (K,) bool inlier
+    mask; all False when there are fewer matches than the minimal sample (4 for H, 7 for F) or no model is found."""
+    if len(m) < (4 if model == "homography" else 7):
+        return np.zeros(len(m), bool)
+    csv, out = os.path.join(work, tag + ".corr.csv"), os.path.join(work, tag + ".h.json")
+    np.savetxt(csv, np.hstack([k0[m[:, 0]], k1[m[:, 1]]]), delimiter=",", fmt="%.6f")
+    subprocess.run([binary, "estimate", model, "--input", csv, "--threshold", str(px), "--seed", "0",
+                    "--output", out], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    j = json.load(open(out))
+    return np.array(j["inliers"], bool) if j["found"] else np.zeros(len(m), bool)
+
+
 def summarise(correct, total):
     correct, total = np.array(correct, float), np.array(total, float)
     return {"pairs": len(correct), "correct_per_pair": float(correct.mean()), "matches_per_pair": float(total.mean()),
@@ -146,12 +165,21 @@ def main():
     ap.add_argument("--photo-set", choices=photos.PHOTO_SETS, default="extended",
                     help="with --photos train: which training photo set (photos.py)")
     ap.add_argument("--no-stereo", action="store_true")
+    ap.add_argument("--verify", action="store_true",
+                    help="also write ``homography_verified``: every method's matches kept only where this project's "
+                         "MAGSAC++ homography (`openglue estimate homography`, inlier threshold --px) accepts them, "
+                         "the output `openglue match --geometry homography` marks as inliers; for the model, "
+                         "verified at each threshold of the sweep, as `--match-threshold t` would be")
+    ap.add_argument("--verify-px", type=float, default=3.0,
+                    help="MAGSAC++ inlier threshold of --verify in pixels (`openglue match --threshold`; its default "
+                         "is 1)")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
     ours = Ours(args.binary, args.weights, args.work, args.max_keypoints)
     spec = PairSpec(size=(640, 480))
 
     rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
+    verified = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
     pair_photo = []  # the photo of each pair, for the per-photo breakdown
     if args.photos == "heldout":
         names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")]
@@ -180,15 +208,24 @@ def main():
                 keep = sc > t
                 rows["openglue"][t][0].append(int(good[keep].sum()))
                 rows["openglue"][t][1].append(int(keep.sum()))
+                if args.verify:
+                    inl = verify(args.binary, args.work, tag, ka, kb, m[keep], args.verify_px)
+                    verified["openglue"][t][0].append(int(good[keep][inl].sum()))
+                    verified["openglue"][t][1].append(int(inl.sum()))
             ms = smnn(load_file(fa)["descriptors"].astype(np.float64), load_file(fb)["descriptors"].astype(np.float64))
             g = ok(ms, ka, kb)
             rows["smnn_same"][0].append(int(g.sum()))
             rows["smnn_same"][1].append(len(ms))
             (ca, da), (cb, db) = cv2_sift(a), cv2_sift(b)
             mc = smnn(da, db)
-            g = ok(mc, ca, cb)
-            rows["smnn_cv2"][0].append(int(g.sum()))
+            gc = ok(mc, ca, cb)
+            rows["smnn_cv2"][0].append(int(gc.sum()))
             rows["smnn_cv2"][1].append(len(mc))
+            if args.verify:
+                for key, mm, gg, k0, k1 in (("smnn_same", ms, g, ka, kb), ("smnn_cv2", mc, gc, ca, cb)):
+                    inl = verify(args.binary, args.work, tag, k0, k1, mm, args.verify_px)
+                    verified[key][0].append(int(gg[inl].sum()))
+                    verified[key][1].append(int(inl.sum()))
             print(f"{tag}: openglue@0.2 {rows['openglue'][0.2][0][-1]}/{rows['openglue'][0.2][1][-1]}  "
                   f"smnn_cv2 {rows['smnn_cv2'][0][-1]}/{rows['smnn_cv2'][1][-1]}  "
                   f"smnn_same {rows['smnn_same'][0][-1]}/{rows['smnn_same'][1][-1]}", flush=True)
@@ -196,6 +233,11 @@ def main():
         "openglue": {f"{t:.2f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
         "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
     headline(result["homography"])
+    if args.verify:
+        result["verify_px"] = args.verify_px
+        result["homography_verified"] = headline({
+            "openglue": {f"{t:.2f}": summarise(*verified["openglue"][t]) for t in THRESHOLDS},
+            "smnn_cv2": summarise(*verified["smnn_cv2"]), "smnn_same": summarise(*verified["smnn_same"])})
 
     def of_photo(pair_rows, name):
         return [[v for v, n in zip(col, pair_photo) if n == name] for col in pair_rows]
@@ -242,6 +284,15 @@ def main():
     good, known = stereo_ok(mc, cl, cr)
     stereo["smnn_cv2"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
     result["stereo_motorcycle"] = stereo
+    if args.verify:  # the stereo pair is not a homography: verified by a fundamental matrix, as `openglue match` does
+        def verified_counts(mm, k0, k1, tag):
+            inl = verify(args.binary, args.work, tag, k0, k1, mm, args.verify_px, "fundamental")
+            good, known = stereo_ok(mm[inl], k0, k1)
+            return {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
+
+        result["stereo_motorcycle_verified"] = {
+            "openglue": {f"{t:.2f}": verified_counts(m[sc > t], kl, kr, "moto") for t in THRESHOLDS},
+            "smnn_same": verified_counts(ms, kl, kr, "moto"), "smnn_cv2": verified_counts(mc, cl, cr, "moto")}
     finish(result, args.out)
 
 

@@ -56,7 +56,17 @@ def main():
     ap.add_argument("--new-photos-only", action="store_true",
                     help="draw only from the photos that --photos adds to the set before it (to give a newly added "
                          "set as many pairs per photo as the older ones have)")
+    ap.add_argument("--shrink-prob", type=float, default=0.0,
+                    help="probability that a pair's photo is first shrunk (photos.shrink_to) to a long side drawn "
+                         "uniformly from --shrink-long-side, so that the pair is an upsampled crop; drawn from its own "
+                         "generator (seed, i, 1), so a pair keeps its photo, homographies and photometric change")
+    ap.add_argument("--shrink-long-side", type=int, nargs=2, default=(320, 512), metavar=("LO", "HI"))
     args = ap.parse_args()
+    if not 0.0 <= args.shrink_prob <= 1.0:
+        raise SystemExit(f"--shrink-prob {args.shrink_prob}: expected a probability in [0, 1]")
+    lo_side, hi_side = args.shrink_long_side
+    if not 16 <= lo_side <= hi_side:
+        raise SystemExit(f"--shrink-long-side {lo_side} {hi_side}: expected 16 <= LO <= HI")
 
     os.makedirs(args.out, exist_ok=True)
     names = photos.training_names(args.photos)
@@ -83,7 +93,12 @@ def main():
             for j, i in enumerate(range(lo, hi)):
                 rng = np.random.default_rng([args.seed, i])
                 which = int(rng.integers(len(names)))
-                img_a, img_b, h_ab = make_pair(rgb[names[which]], rng, spec)
+                photo = rgb[names[which]]
+                if args.shrink_prob > 0:
+                    shrink_rng = np.random.default_rng([args.seed, i, 1])
+                    if shrink_rng.random() < args.shrink_prob:
+                        photo = photos.shrink_to(photo, int(shrink_rng.integers(lo_side, hi_side + 1)))
+                img_a, img_b, h_ab = make_pair(photo, rng, spec)
                 arrays["H"][j] = h_ab
                 arrays["photo"][j] = which
                 for s, img in enumerate((img_a, img_b)):

@@ -391,6 +391,19 @@ def load_rgb(name: str) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def shrink_to(img: np.ndarray, long_side: int) -> np.ndarray:
+    """(H, W, C) image shrunk (INTER_AREA) so that its longer side is ``long_side`` pixels; unchanged when it
+    already is no longer. Pairs drawn from a shrunk photo are *upsampled* crops, as the held-out photos'
+    (astronaut 512, coffee 600, chelsea 451 px long) are at 640 x 480, where the wallpapers' are downsampled."""
+    import cv2
+
+    f = long_side / max(img.shape[:2])
+    if f >= 1.0:
+        return img
+    return cv2.resize(img, (max(1, round(img.shape[1] * f)), max(1, round(img.shape[0] * f))),
+                      interpolation=cv2.INTER_AREA)
+
+
 def _set_of(name: str) -> str:
     """The photo set that adds ``name`` (``base`` for the installed packages' photos)."""
     for which, _url, _sha, members in EXTRA_ARCHIVES:

@@ -81,6 +81,9 @@ def main():
     ap.add_argument("--seed", type=int, default=99)
     ap.add_argument("--pairs-per-photo", type=int, default=2)
     ap.add_argument("--max-photos", type=int, default=None, help="only the first N photos (a quick check)")
+    ap.add_argument("--long-side", type=int, default=None,
+                    help="shrink each photo to this many pixels on its long side first (photos.shrink_to), so that "
+                         "the 640 x 480 pairs are upsampled crops as the held-out photos' are")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help="comma-separated names from VARIANTS (default all); 'shipped' alone scores a model cheaply")
@@ -112,9 +115,11 @@ def main():
     t0 = time.time()
     for pi, name in enumerate(names):
         photo = photos.load_rgb(name)
+        if args.long_side is not None:
+            photo = photos.shrink_to(photo, args.long_side)
         for k in range(args.pairs_per_photo):
             a, b, h = make_pair(photo, np.random.default_rng([args.seed, pi, k]), spec)
-            tag = f"{name}_{k:03d}"
+            tag = f"{name}_{k:03d}" + (f"_long{args.long_side}" if args.long_side else "")
             fa, fb = features(tag + "_a", a), features(tag + "_b", b)
             ka, kb = fa["keypoints"].astype(np.float64), fb["keypoints"].astype(np.float64)
 
