@@ -166,10 +166,11 @@ def main():
                     help="with --photos train: which training photo set (photos.py)")
     ap.add_argument("--no-stereo", action="store_true")
     ap.add_argument("--verify", action="store_true",
-                    help="also write ``homography_verified``: every method's matches kept only where this project's "
-                         "MAGSAC++ homography (`openglue estimate homography`, inlier threshold --px) accepts them, "
-                         "the output `openglue match --geometry homography` marks as inliers; for the model, "
-                         "verified at each threshold of the sweep, as `--match-threshold t` would be")
+                    help="also write ``homography_verified`` and ``stereo_motorcycle_verified``: every method's "
+                         "matches kept only where this project's MAGSAC++ (`openglue estimate`: a homography for the "
+                         "homography pairs, a fundamental matrix for the stereo pair, inlier threshold --verify-px) "
+                         "accepts them, as `openglue match --geometry ...` marks inliers; for the model, verified at "
+                         "each threshold of the sweep, as `--match-threshold t` would be")
     ap.add_argument("--verify-px", type=float, default=3.0,
                     help="MAGSAC++ inlier threshold of --verify in pixels (`openglue match --threshold`; its default "
                          "is 1)")

@@ -385,15 +385,14 @@ def load_rgb(name: str) -> np.ndarray:
     if img is None:
         raise FileNotFoundError(path_of(name))
     max_side = _MAX_SIDE.get(_set_of(name))
-    if max_side is not None and max(img.shape[:2]) > max_side:
-        f = max_side / max(img.shape[:2])
-        img = cv2.resize(img, (round(img.shape[1] * f), round(img.shape[0] * f)), interpolation=cv2.INTER_AREA)
+    if max_side is not None:
+        img = shrink_to(img, max_side)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def shrink_to(img: np.ndarray, long_side: int) -> np.ndarray:
     """(H, W, C) image shrunk (INTER_AREA) so that its longer side is ``long_side`` pixels; unchanged when it
-    already is no longer. Pairs drawn from a shrunk photo are *upsampled* crops, as the held-out photos'
+    already is no longer (``load_rgb`` caps the wallpapers with it). Pairs drawn from a shrunk photo are *upsampled* crops, as the held-out photos'
     (astronaut 512, coffee 600, chelsea 451 px long) are at 640 x 480, where the wallpapers' are downsampled."""
     import cv2
 
