@@ -104,6 +104,17 @@ pub trait Real:
         }
     }
 
+    /// `Σ_k a[k]·b[k]` over the common length, in a fixed order (16 partial sums, combined
+    /// pairwise) without fused multiply-adds, so every instruction set gives the same bits.
+    fn dot(a: &[Self], b: &[Self]) -> Self {
+        dot_lanes(a, b)
+    }
+
+    /// `y[k] += alpha·x[k]` over the common length (a multiply, then an add).
+    fn axpy(y: &mut [Self], alpha: Self, x: &[Self]) {
+        axpy_plain(y, alpha, x)
+    }
+
     /// This thread's reusable scratch buffer (see [`with_scratch`]).
     fn scratch() -> &'static std::thread::LocalKey<std::cell::RefCell<Vec<Self>>>;
 }
@@ -182,6 +193,14 @@ impl Real for f32 {
             || unsafe { exp_sum_avx2(std::slice::from_raw_parts_mut(p, len), shift) },
             || unsafe { exp_sum_avx512(std::slice::from_raw_parts_mut(p, len), shift) },
         )
+    }
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let mut out = 0.0;
+        dot_f32(a, b, &mut out);
+        out
+    }
+    fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+        axpy_f32(y, alpha, x)
     }
     fn logsumexp_plus(z: &[f32], v: &[f32], _buf: &mut [f32]) -> f32 {
         assert_eq!(z.len(), v.len());
@@ -264,6 +283,43 @@ impl Real for f64 {
 /// Number of independent accumulators in reductions. Fixed (not the SIMD width) so that every
 /// code path sums in the same order.
 const LANES: usize = 16;
+
+#[inline(always)]
+fn dot_lanes<T: Real>(a: &[T], b: &[T]) -> T {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [T::zero(); LANES];
+    let mut ca = a.chunks_exact(LANES);
+    let mut cb = b.chunks_exact(LANES);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    for (l, (&x, &y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
+        acc[l] += x * y;
+    }
+    reduce_lanes(&acc)
+}
+
+#[inline(always)]
+fn axpy_plain<T: Real>(y: &mut [T], alpha: T, x: &[T]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
+    }
+}
+
+crate::simd::multiversion! {
+    fn dot_f32(a: &[f32], b: &[f32], out: &mut f32) {
+        *out = dot_lanes(a, b);
+    }
+}
+
+crate::simd::multiversion! {
+    fn axpy_f32(y: &mut [f32], alpha: f32, x: &[f32]) {
+        axpy_plain(y, alpha, x);
+    }
+}
 
 #[inline(always)]
 fn reduce_lanes<T: Real>(acc: &[T; LANES]) -> T {

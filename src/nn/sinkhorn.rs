@@ -28,28 +28,31 @@
 //! logsumexp_i(Z_ij + u_i) = w' + ln Σ_i K_ij · exp(u_i + r_i − w'),      w' = max_i (u_i + r_i)
 //! ```
 //!
-//! so an iteration is two matrix–vector products and `M + N` exponentials instead of
-//! `2 (M+1)(N+1)` exponentials. Every factor is at most 1, so nothing overflows; a sum can only
-//! lose accuracy by underflow, when its largest term is tiny. A row or column whose sum is below
-//! `2^−60` (or not finite) is recomputed with the log-domain log-sum-exp above, so every term that
-//! is dropped by underflow is below `e^−87` of its sum (relative effect under 1e−16).
-//! [`log_optimal_transport_log_domain`] is the log-domain formulation itself, operation for
-//! operation (PyTorch's); the two agree to rounding (the tests compare them).
+//! so an iteration is one pass over `K` (a dot product per row for `u`, then each row's share of
+//! the column sums while the row is still in cache) and `M + N` exponentials, instead of two passes
+//! and `2 (M+1)(N+1)` exponentials. The column sums are accumulated per unit of 32 rows
+//! with the unit's own shift `w_unit = max (u_i + r_i)` over its rows, then combined in unit order
+//! with the factors `exp(w_unit − w')`, so the order of every sum is fixed by the sizes alone (not
+//! by the thread count).
+//!
+//! Every factor is at most 1, so nothing overflows; a sum can only lose accuracy by underflow. A
+//! row or column whose sum is below `2^−60` (or not finite) is recomputed with the log-domain
+//! log-sum-exp above. Otherwise each term lost to underflow is below `e^−87`, so all of them
+//! together (at most `M + N + 2` terms) are below 2·10^−16 of the sum. [`log_optimal_transport_log_domain`]
+//! is the log-domain formulation itself, operation for operation (PyTorch's); the two agree to
+//! rounding (the tests compare them; `cargo bench --bench sinkhorn` times them side by side).
 
 use ndarray::{Array2, ArrayView2};
 
 use crate::parallel::{for_each_unit, SharedMut};
 use crate::real::{finite_or_zero, with_scratch, Real};
 
-/// Rows per work unit of the row update, columns per work unit of the column update. A column
-/// unit reads its `rows × COL_CHUNK` strip twice (maximum, then sum), so the strip is sized to stay
-/// in L2 (512 KiB at 2048 rows); columns are independent, so the size does not change results.
+/// Rows per work unit of the row updates, columns per work unit of the column updates. In the log
+/// domain a column unit reads its `rows × COL_CHUNK` strip twice (maximum, then sum), so the strip
+/// is sized to stay in L2 (512 KiB at 2048 rows). Both are fixed, so results do not depend on the
+/// thread count.
 const ROW_CHUNK: usize = 32;
 const COL_CHUNK: usize = 64;
-
-/// Partial sums per dot product of the scaling-domain row update (a fixed order, so the result does
-/// not depend on the instruction set or the thread count).
-const LANES: usize = 16;
 
 /// A scaling-domain sum below this (2^−60) is recomputed in the log domain (see the module docs).
 const TINY: f64 = 8.673_617_379_884_035e-19;
@@ -107,19 +110,29 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
     }
     let ks = kernel.as_slice().expect("standard layout");
 
+    // One pass over K per iteration: a unit of ROW_CHUNK rows computes their u_i, then adds its
+    // rows' share of the column sums, Σ_{i in unit} K_ij exp(u_i + r_i − w_unit), with its own
+    // shift w_unit = max (u_i + r_i) over its rows, while those rows are still in cache. The
+    // partial sums are then combined in unit order, rescaled to the common shift
+    // w' = max w_unit, so the result does not depend on the thread count.
+    let units = rows.div_ceil(ROW_CHUNK);
     let mut u = vec![T::zero(); rows];
     let mut v = vec![T::zero(); cols];
     let mut ev = vec![T::zero(); cols];
-    let mut eu = vec![T::zero(); rows];
+    let mut partial = vec![T::zero(); units * cols];
+    let mut unit_shift = vec![T::zero(); units];
     for _ in 0..iters {
         // Rows: u_i = log_a_i − (r_i + w + ln Σ_j K_ij exp(v_j − w)).
         let w = finite_or_zero(T::max_of(&v));
         ev.copy_from_slice(&v);
         T::exp_shifted_sum(&mut ev, w);
-        let up = SharedMut(u.as_mut_ptr());
-        for_each_unit(rows.div_ceil(ROW_CHUNK), |unit| {
-            for i in unit * ROW_CHUNK..rows.min((unit + 1) * ROW_CHUNK) {
-                let s = dot(&ks[i * cols..(i + 1) * cols], &ev);
+        let (up, pp, sp) = (SharedMut(u.as_mut_ptr()), SharedMut(partial.as_mut_ptr()), SharedMut(unit_shift.as_mut_ptr()));
+        let (v_ref, ev_ref) = (&v, &ev);
+        for_each_unit(units, |unit| {
+            let (lo, hi) = (unit * ROW_CHUNK, rows.min((unit + 1) * ROW_CHUNK));
+            let mut shifted = [T::zero(); ROW_CHUNK];
+            for i in lo..hi {
+                let s = T::dot(&ks[i * cols..(i + 1) * cols], ev_ref);
                 let lse = if s >= tiny && s.is_finite() {
                     (s.ln() + w) + r[i]
                 } else {
@@ -127,30 +140,35 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
                     with_scratch::<T, _>(2 * cols, |buf| {
                         let (zi, work) = buf.split_at_mut(cols);
                         z_row(i, zi);
-                        T::logsumexp_plus(zi, &v, work)
+                        T::logsumexp_plus(zi, v_ref, work)
                     })
                 };
+                let ui = log_a[i] - lse;
                 // SAFETY: the unit writes only u[i] for its own rows.
-                unsafe { *up.at(i) = log_a[i] - lse };
+                unsafe { *up.at(i) = ui };
+                shifted[i - lo] = ui + r[i];
             }
+            let shift = finite_or_zero(T::max_of(&shifted[..hi - lo]));
+            // SAFETY: the unit writes only its own row of `partial` and entry of `unit_shift`.
+            let part = unsafe { std::slice::from_raw_parts_mut(pp.at(unit * cols), cols) };
+            part.fill(T::zero());
+            for i in lo..hi {
+                let e = (shifted[i - lo] - shift).exp();
+                T::axpy(part, e, &ks[i * cols..(i + 1) * cols]);
+            }
+            unsafe { *sp.at(unit) = shift };
         });
-        // Columns: v_j = log_b_j − (w' + ln Σ_i K_ij exp(u_i + r_i − w')).
-        for ((e, &ui), &ri) in eu.iter_mut().zip(&u).zip(&r) {
-            *e = ui + ri;
-        }
-        let w = finite_or_zero(T::max_of(&eu));
-        T::exp_shifted_sum(&mut eu, w);
+        // Columns: v_j = log_b_j − (w' + ln Σ_unit partial_unit,j exp(w_unit − w')).
+        let w = finite_or_zero(T::max_of(&unit_shift));
+        let factors: Vec<T> = unit_shift.iter().map(|&s| (s - w).exp()).collect();
         let vp = SharedMut(v.as_mut_ptr());
-        let (u, eu) = (&u, &eu);
+        let (u, partial) = (&u, &partial);
         for_each_unit(cols.div_ceil(COL_CHUNK), |unit| {
             let c0 = unit * COL_CHUNK;
             let width = COL_CHUNK.min(cols - c0);
             let mut sum = [T::zero(); COL_CHUNK];
-            for (i, &e) in eu.iter().enumerate() {
-                let kr = &ks[i * cols + c0..][..width];
-                for (acc, &k) in sum.iter_mut().zip(kr) {
-                    *acc += k * e;
-                }
+            for (p, &f) in factors.iter().enumerate() {
+                T::axpy(&mut sum[..width], f, &partial[p * cols + c0..][..width]);
             }
             for (jj, &s) in sum[..width].iter().enumerate() {
                 let j = c0 + jj;
@@ -170,12 +188,13 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
     let mut out = kernel;
     let op = SharedMut(out.as_mut_ptr());
     for_each_unit(rows.div_ceil(ROW_CHUNK), |unit| {
-        for i in unit * ROW_CHUNK..rows.min((unit + 1) * ROW_CHUNK) {
+        let (lo, hi) = (unit * ROW_CHUNK, rows.min((unit + 1) * ROW_CHUNK));
+        for (i, &ui) in (lo..hi).zip(&u[lo..hi]) {
             // SAFETY: the unit writes only its own rows.
             let row = unsafe { std::slice::from_raw_parts_mut(op.at(i * cols), cols) };
             z_row(i, row);
             for (x, &vj) in row.iter_mut().zip(&v) {
-                *x = ((*x + u[i]) + vj) - norm;
+                *x = ((*x + ui) + vj) - norm;
             }
         }
     });
@@ -190,30 +209,6 @@ fn log_marginals<T: Real>(m: usize, n: usize) -> (Vec<T>, Vec<T>, T) {
     log_a[m] += T::of((n as f64).ln());
     log_b[n] += T::of((m as f64).ln());
     (log_a, log_b, norm)
-}
-
-/// `Σ_k a_k b_k` with [`LANES`] partial sums combined pairwise, in a fixed order.
-#[inline]
-fn dot<T: Real>(a: &[T], b: &[T]) -> T {
-    let mut acc = [T::zero(); LANES];
-    let mut ca = a.chunks_exact(LANES);
-    let mut cb = b.chunks_exact(LANES);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    for (l, (&x, &y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
-        acc[l] += x * y;
-    }
-    let mut w = LANES;
-    while w > 1 {
-        w /= 2;
-        for l in 0..w {
-            acc[l] = acc[l] + acc[l + w];
-        }
-    }
-    acc[0]
 }
 
 /// `logsumexp_i(Z_ij + u_i)` of column `j` in the log domain (the fallback of the column update);
