@@ -16,6 +16,7 @@ Input: fixtures/match/motorcycle_{left,right}.jpg (Middlebury 2014 via scikit-im
   process, after imports and model loading (which the Rust time includes), median of N runs.
 
 Usage: cargo build --release && /tmp/refenv/bin/python scripts/bench_match.py [--runs 5]
+       [--baseline-binary OLD/openglue]   (another build, its runs interleaved with this one's: before/after)
 """
 import argparse
 import json
@@ -122,6 +123,8 @@ def python_pipeline(model, threshold, paths, stages):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--baseline-binary", default=None,
+                    help="another openglue build, timed in the same loop (runs interleaved) for a before/after ratio")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     paths = []
@@ -137,12 +140,20 @@ def main():
            "--output", str(tmp / "m.json")]
     env = dict(os.environ, RAYON_NUM_THREADS="2")
     subprocess.run(cmd, env=env, check=True)
-    walls, secs = [], []
+    base_cmd = [args.baseline_binary] + cmd[1:] if args.baseline_binary else None
+    if base_cmd:
+        subprocess.run(base_cmd, env=env, check=True)
+    walls, secs, base_walls, base_secs = [], [], [], []
     for _ in range(args.runs):
         t = time.perf_counter()
         subprocess.run(cmd, env=env, check=True)
         walls.append(time.perf_counter() - t)
         secs.append(json.loads((tmp / "m.json").read_text()))
+        if base_cmd:
+            t = time.perf_counter()
+            subprocess.run(base_cmd, env=env, check=True)
+            base_walls.append(time.perf_counter() - t)
+            base_secs.append(json.loads((tmp / "m.json").read_text()))
     # The two extractions one after the other (openglue extract processes, 2 threads each).
     seq = []
     for _ in range(args.runs):
@@ -190,6 +201,13 @@ def main():
           f"vs {s['extract_wall']:.3f} s for both in parallel inside `openglue match`")
     print(f"speed-up (python total / rs process wall): {py['total'] / rs_wall:.2f}x at 2 threads, "
           f"{min(py['total'], py1['total']) / rs_wall:.2f}x against the faster python setting")
+    if base_cmd:
+        bw = sorted(base_walls)[len(base_walls) // 2]
+        bm = sorted(b["seconds"]["match"] for b in base_secs)[len(base_secs) // 2]
+        rm = sorted(x["seconds"]["match"] for x in secs)[len(secs) // 2]
+        print(f"baseline {args.baseline_binary} (runs interleaved with the above): process wall {bw:.3f} s, "
+              f"match stage {bm:.3f} s; this build / baseline: wall {rs_wall / bw:.3f}, match {rm / bm:.3f}; "
+              f"matches {base_secs[0]['num_matches']} vs {rs['num_matches']}")
 
 
 if __name__ == "__main__":
