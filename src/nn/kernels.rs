@@ -70,7 +70,7 @@ pub fn softmax_attention_f32(
         }
         if std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma")
-            && dh.is_multiple_of(x86::CB_256)
+            && dh.is_multiple_of(2)
         {
             x86::attention(x86::Isa::Avx2, shape, q, k, v, out);
             return true;
@@ -101,7 +101,10 @@ mod x86 {
 
     /// Channels per register block of the value product.
     pub const CB_512: usize = 8;
-    pub const CB_256: usize = 4;
+    /// Six channels × two query vectors = 12 accumulators: with a 4-cycle FMA latency and two FMA
+    /// pipes (Zen 3, Skylake) eight chains are the bare minimum to keep both busy, twelve leave slack.
+    /// `dh` need only be even: the last 2 or 4 channels get a narrower block.
+    pub const CB_256: usize = 6;
     /// Keys per register block of the score product.
     const KB_512: usize = 12;
     const KB_256: usize = 6;
@@ -493,38 +496,69 @@ mod x86 {
             for l in 0..NV {
                 sums[l] = V::add(sums[l], bs[l]);
             }
-            for c0 in (0..dh).step_by(CB) {
-                let mut a = [[V::splat(0.0); NV]; CB];
-                if j0 > 0 {
-                    for (cc, ac) in a.iter_mut().enumerate() {
-                        for (l, x) in ac.iter_mut().enumerate() {
-                            *x = V::load(acc.add((c0 + cc) * qw + l * V::LANES));
-                        }
-                    }
-                }
-                for j in j0..j0 + jl {
-                    let row = s.add(j * qw);
-                    let mut w = [V::splat(0.0); NV];
-                    for (l, x) in w.iter_mut().enumerate() {
-                        *x = V::load(row.add(l * V::LANES));
-                    }
-                    let vr = vt.add(j * dh + c0);
-                    for (cc, ac) in a.iter_mut().enumerate() {
-                        let x = V::splat(*vr.add(cc));
-                        for l in 0..NV {
-                            ac[l] = V::fma(w[l], x, ac[l]);
-                        }
-                    }
-                }
-                for (cc, ac) in a.iter().enumerate() {
-                    for l in 0..NV {
-                        V::store(acc.add((c0 + cc) * qw + l * V::LANES), ac[l]);
-                    }
-                }
+            // Blocks of CB channels, then a narrower block for the rest (dh is even; see `CB_256`).
+            let mut c0 = 0;
+            while c0 + CB <= dh {
+                value_block::<V, CB>(s, j0, jl, vt, dh, c0, acc);
+                c0 += CB;
+            }
+            match dh - c0 {
+                0 => {}
+                2 => value_block::<V, 2>(s, j0, jl, vt, dh, c0, acc),
+                4 => value_block::<V, 4>(s, j0, jl, vt, dh, c0, acc),
+                6 => value_block::<V, 6>(s, j0, jl, vt, dh, c0, acc),
+                r => unreachable!("{r} channels left over: dh is even (AVX2) or a multiple of CB (AVX-512)"),
             }
             j0 += jl;
         }
         sums
+    }
+
+    /// `acc[c0 .. c0 + W] += Σ_{j in j0 .. j0 + jl} v_t[j][c] · S[j][·]` (overwritten when `j0 = 0`):
+    /// `W × NV` accumulators in registers. Each channel's sum over the keys runs in key order
+    /// whatever `W` is, so the block width changes no result.
+    ///
+    /// # Safety
+    /// As [`weighted_values`], with `c0 + W ≤ dh`.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn value_block<V: Simd, const W: usize>(
+        s: *const f32,
+        j0: usize,
+        jl: usize,
+        vt: *const f32,
+        dh: usize,
+        c0: usize,
+        acc: *mut f32,
+    ) {
+        let qw = NV * V::LANES;
+        let mut a = [[V::splat(0.0); NV]; W];
+        if j0 > 0 {
+            for (cc, ac) in a.iter_mut().enumerate() {
+                for (l, x) in ac.iter_mut().enumerate() {
+                    *x = V::load(acc.add((c0 + cc) * qw + l * V::LANES));
+                }
+            }
+        }
+        for j in j0..j0 + jl {
+            let row = s.add(j * qw);
+            let mut w = [V::splat(0.0); NV];
+            for (l, x) in w.iter_mut().enumerate() {
+                *x = V::load(row.add(l * V::LANES));
+            }
+            let vr = vt.add(j * dh + c0);
+            for (cc, ac) in a.iter_mut().enumerate() {
+                let x = V::splat(*vr.add(cc));
+                for l in 0..NV {
+                    ac[l] = V::fma(w[l], x, ac[l]);
+                }
+            }
+        }
+        for (cc, ac) in a.iter().enumerate() {
+            for l in 0..NV {
+                V::store(acc.add((c0 + cc) * qw + l * V::LANES), ac[l]);
+            }
+        }
     }
 }
 
@@ -583,6 +617,8 @@ mod tests {
             (32, 1, 17, 130, 16),
             (48, 3, 200, 25, 128),
             (64, 1, 5, 300, 128),
+            (24, 2, 40, 50, 128),
+            (20, 2, 19, 33, 16),
         ] {
             let q = data(d * n, 1, 6.0);
             let k = data(d * m, 2, 6.0);
@@ -590,7 +626,7 @@ mod tests {
             let want = reference(&q, &k, &v, d, n, m, heads);
             for &isa in &isas {
                 let dh = d / heads;
-                if dh % if isa == Isa::Avx512 { super::x86::CB_512 } else { super::x86::CB_256 } != 0 {
+                if dh % if isa == Isa::Avx512 { super::x86::CB_512 } else { 2 } != 0 {
                     continue;
                 }
                 let mut out = vec![f32::NAN; d * n];
