@@ -80,6 +80,35 @@ pub fn softmax_attention_f32(
     false
 }
 
+/// A 1×1 convolution `y (out, N) = W (out, in) · [x_0; x_1; …] + b` with a fused kernel, if this
+/// CPU has one (AVX2 + FMA): `parts` are `(x_p, rows_p)`, each a standard-layout `(rows_p, N)` slice,
+/// their rows summing to `in`; `w` is `(out, in)` row-major, `y` `(out, N)` standard layout and
+/// overwritten. Returns `false`, without touching `y`, when no kernel applies.
+///
+/// Why: the general gemm packs the weights again for every work unit of points and the points for
+/// every call; here the weights are packed once per call as `[block of OB outputs][in][OB]` and the
+/// points are read where they are (`x_p[c][i..i + 16]` is contiguous). Each output is
+/// `b[o] + Σ_c W[o][c]·x[c][i]` accumulated in channel order with fused multiply-adds, so results do
+/// not depend on the thread count or the point chunking.
+pub fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize, y: &mut [f32]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let out = bias.len();
+        let inputs: usize = parts.iter().map(|p| p.1).sum();
+        if n == 0 || out == 0 || inputs == 0 {
+            return false;
+        }
+        assert!(w.len() == out * inputs && y.len() == out * n);
+        assert!(parts.iter().all(|(x, k)| x.len() == k * n));
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            x86::conv1x1(w, bias, parts, n, y);
+            return true;
+        }
+    }
+    let _ = (w, bias, parts, n, y);
+    false
+}
+
 /// The x86-64 kernels, written once over a small vector abstraction ([`x86::Simd`]) and
 /// instantiated for AVX-512 (16 lanes, 32 registers) and AVX2+FMA (8 lanes, 16 registers).
 ///
@@ -349,6 +378,120 @@ mod x86 {
             })
         });
         PACKED.with(|c| c.set(packed));
+    }
+
+    /// Outputs per register block of the convolution kernel (6 × 2 vectors = 12 accumulators).
+    const OB: usize = 6;
+    /// Points per panel of the convolution kernel (two AVX2 vectors).
+    const PW: usize = 16;
+
+    thread_local! {
+        /// The calling thread's buffer for the packed convolution weights, reused across calls.
+        static CONV_PACKED: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    }
+
+    pub fn conv1x1(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize, y: &mut [f32]) {
+        let out = bias.len();
+        let inputs: usize = parts.iter().map(|p| p.1).sum();
+        let nb = out.div_ceil(OB);
+        let mut packed = CONV_PACKED.with(|c| c.take());
+        packed.clear();
+        packed.resize(nb * inputs * OB, 0.0);
+        for b in 0..nb {
+            for r in 0..OB.min(out - b * OB) {
+                let row = &w[(b * OB + r) * inputs..][..inputs];
+                for (c, &x) in row.iter().enumerate() {
+                    packed[(b * inputs + c) * OB + r] = x;
+                }
+            }
+        }
+        let wp = &packed[..];
+        let yp = SharedMut(y.as_mut_ptr());
+        let chunk = crate::nn::layers::POINT_CHUNK;
+        for_each_unit(n.div_ceil(chunk), |u| {
+            let (i0, i1) = (u * chunk, n.min((u + 1) * chunk));
+            // SAFETY: AVX2 and FMA were detected by the caller; the unit writes only columns
+            // [i0, i1) of y, which no other unit writes.
+            unsafe { conv_unit_avx2(wp, bias, parts, n, i0, i1, yp) };
+        });
+        CONV_PACKED.with(|c| c.set(packed));
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn conv_unit_avx2(
+        wp: &[f32],
+        bias: &[f32],
+        parts: &[(&[f32], usize)],
+        n: usize,
+        i0: usize,
+        i1: usize,
+        y: SharedMut<f32>,
+    ) {
+        let out = bias.len();
+        let inputs: usize = parts.iter().map(|p| p.1).sum();
+        let nb = out.div_ceil(OB);
+        // Each panel of PW points is first copied, zero-padded, into `panel` (inputs × PW,
+        // contiguous): read in place, its rows lie N floats apart, which for N a multiple of 1024
+        // maps them all to a few L1 sets, and every output block would fetch them again from L2.
+        with_scratch::<f32, _>(inputs * PW, |panel| {
+            let mut i = i0;
+            while i < i1 {
+                let valid = PW.min(i1 - i);
+                let mut c = 0;
+                for (x, k) in parts {
+                    for r in 0..*k {
+                        let dst = &mut panel[c * PW..(c + 1) * PW];
+                        let src = &x[r * n + i..r * n + i + valid];
+                        if valid == PW {
+                            // Two vector moves, not a call to memmove per 64 bytes.
+                            Y::store(dst.as_mut_ptr(), Y::load(src.as_ptr()));
+                            Y::store(dst.as_mut_ptr().add(8), Y::load(src.as_ptr().add(8)));
+                        } else {
+                            dst[..valid].copy_from_slice(src);
+                            dst[valid..].fill(0.0);
+                        }
+                        c += 1;
+                    }
+                }
+                let mut res = [[0f32; PW]; OB];
+                for b in 0..nb {
+                    let mut acc = [[Y::splat(0.0); 2]; OB];
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let bv = Y::splat(bias.get(b * OB + r).copied().unwrap_or(0.0));
+                        *a = [bv, bv];
+                    }
+                    panel_fma(&mut acc, wp.as_ptr().add(b * inputs * OB), panel.as_ptr(), PW, inputs);
+                    for r in 0..OB.min(out - b * OB) {
+                        let dst = y.at((b * OB + r) * n + i);
+                        if valid == PW {
+                            Y::store(dst, acc[r][0]);
+                            Y::store(dst.add(8), acc[r][1]);
+                        } else {
+                            Y::store(res[r].as_mut_ptr(), acc[r][0]);
+                            Y::store(res[r].as_mut_ptr().add(8), acc[r][1]);
+                            std::ptr::copy_nonoverlapping(res[r].as_ptr(), dst, valid);
+                        }
+                    }
+                }
+                i += valid;
+            }
+        });
+    }
+
+    /// `acc[r][l] += Σ_{c < k} w[c][r] · x[c][8l .. 8l + 8]` with `w` packed `[c][OB]` and `x` rows
+    /// at stride `stride`.
+    #[inline(always)]
+    unsafe fn panel_fma(acc: &mut [[Y; 2]; OB], w: *const f32, x: *const f32, stride: usize, k: usize) {
+        for c in 0..k {
+            let xr = x.add(c * stride);
+            let (x0, x1) = (Y::load(xr), Y::load(xr.add(8)));
+            let wc = w.add(c * OB);
+            for r in 0..OB {
+                let wv = Y::splat(*wc.add(r));
+                acc[r][0] = Y::fma(x0, wv, acc[r][0]);
+                acc[r][1] = Y::fma(x1, wv, acc[r][1]);
+            }
+        }
     }
 
     #[target_feature(enable = "avx512f")]
@@ -636,4 +779,43 @@ mod tests {
             }
         }
     }
+
+    /// The fused 1×1 convolution equals a plain f64 evaluation, with partial panels and point
+    /// chunks, an output count off the register block, and a concatenation of parts.
+    #[test]
+    fn fused_conv1x1_matches_reference() {
+        for &(out, ks, n) in &[
+            (128usize, &[128usize][..], 2048usize),
+            (256, &[128, 128][..], 300),
+            (7, &[3][..], 17),
+            (13, &[5, 9, 2][..], 255),
+            (6, &[1][..], 1),
+        ] {
+            let inputs: usize = ks.iter().sum();
+            let w = data(out * inputs, 7, 1.0);
+            let b = data(out, 8, 1.0);
+            let xs: Vec<Vec<f32>> = ks.iter().enumerate().map(|(p, &k)| data(k * n, 9 + p as u64, 4.0)).collect();
+            let parts: Vec<(&[f32], usize)> = xs.iter().zip(ks).map(|(x, &k)| (&x[..], k)).collect();
+            let mut y = vec![f32::NAN; out * n];
+            if !super::conv1x1_f32(&w, &b, &parts, n, &mut y) {
+                return; // no fused kernel on this CPU
+            }
+            for o in 0..out {
+                for i in 0..n {
+                    let mut want = b[o] as f64;
+                    let mut c = 0;
+                    for (x, &k) in xs.iter().zip(ks) {
+                        for r in 0..k {
+                            want += w[o * inputs + c] as f64 * x[r * n + i] as f64;
+                            c += 1;
+                        }
+                    }
+                    let got = y[o * n + i] as f64;
+                    assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()) * (inputs as f64).sqrt(),
+                        "out={out} ks={ks:?} n={n}: y[{o}][{i}] = {got}, want {want}");
+                }
+            }
+        }
+    }
+
 }

@@ -71,6 +71,9 @@ impl<T: Real> Conv1x1<T> {
         for p in parts {
             assert_eq!(p.ncols(), n);
         }
+        if self.forward_cat_fused(parts, y) {
+            return;
+        }
         let yp = SharedMut(y.as_mut_ptr());
         let units = n.div_ceil(POINT_CHUNK);
         let w = &self.weight;
@@ -110,6 +113,32 @@ impl<T: Real> Conv1x1<T> {
                 }
             }
         });
+    }
+
+    /// The fused f32 kernel of [`crate::nn::kernels::conv1x1_f32`] when `T` is f32, every part is in
+    /// standard layout and the CPU has one; `false` (nothing written) otherwise. f64 always takes the
+    /// gemm path, so its sequence of operations is unchanged.
+    fn forward_cat_fused(&self, parts: &[ArrayView2<'_, T>], y: &mut Array2<T>) -> bool {
+        if std::any::TypeId::of::<T>() != std::any::TypeId::of::<f32>() {
+            return false;
+        }
+        let n = y.ncols();
+        let mut slices: Vec<(&[f32], usize)> = Vec::with_capacity(parts.len());
+        for p in parts {
+            let Some(x) = p.as_slice() else { return false };
+            // SAFETY: T is f32 (checked above).
+            slices.push((unsafe { std::slice::from_raw_parts(x.as_ptr() as *const f32, x.len()) }, p.nrows()));
+        }
+        let (Some(w), Some(b)) = (self.weight.as_slice(), self.bias.as_slice()) else { return false };
+        // SAFETY: T is f32 (checked above); y is standard layout (asserted by the caller).
+        let (w, b, ys) = unsafe {
+            (
+                std::slice::from_raw_parts(w.as_ptr() as *const f32, w.len()),
+                std::slice::from_raw_parts(b.as_ptr() as *const f32, b.len()),
+                std::slice::from_raw_parts_mut(y.as_mut_ptr() as *mut f32, y.len()),
+            )
+        };
+        crate::nn::kernels::conv1x1_f32(w, b, &slices, n, ys)
     }
 }
 
