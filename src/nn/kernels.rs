@@ -1,4 +1,5 @@
-//! Hand-written f32 kernels for the hot loop of the matcher: softmax attention.
+//! Hand-written f32 kernels for the hot loops of the matcher: softmax attention (below) and the
+//! 1×1 convolutions ([`conv1x1_f32`], AVX2 + FMA; its own docs say what it computes).
 //!
 //! # Why
 //! Calling a general gemm twice per (head, query tile) spends much of its time packing: it packs
