@@ -86,9 +86,9 @@ pub fn softmax_attention_f32(
 /// their rows summing to `in`; `w` is `(out, in)` row-major, `y` `(out, N)` standard layout and
 /// overwritten. Returns `false`, without touching `y`, when no kernel applies.
 ///
-/// Why: the general gemm packs the weights again for every work unit of points and the points for
-/// every call; here the weights are packed once per call as `[block of OB outputs][in][OB]` and the
-/// points are read where they are (`x_p[c][i..i + 16]` is contiguous). Each output is
+/// Why: the general gemm packs the weights again for every work unit of points; here they are
+/// packed once per call as `[block of 6 outputs][in][6]`, and each panel of 16 points is copied
+/// once into a contiguous `in × 16` block that all output blocks then read from L1. Each output is
 /// `b[o] + Σ_c W[o][c]·x[c][i]` accumulated in channel order with fused multiply-adds, so results do
 /// not depend on the thread count or the point chunking.
 pub fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize, y: &mut [f32]) -> bool {
@@ -650,7 +650,6 @@ mod x86 {
                 0 => {}
                 2 => value_block::<V, 2>(s, j0, jl, vt, dh, c0, acc),
                 4 => value_block::<V, 4>(s, j0, jl, vt, dh, c0, acc),
-                6 => value_block::<V, 6>(s, j0, jl, vt, dh, c0, acc),
                 r => unreachable!("{r} channels left over: dh is even (AVX2) or a multiple of CB (AVX-512)"),
             }
             j0 += jl;
@@ -812,11 +811,12 @@ mod tests {
                         }
                     }
                     let got = y[o * n + i] as f64;
-                    assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()) * (inputs as f64).sqrt(),
-                        "out={out} ks={ks:?} n={n}: y[{o}][{i}] = {got}, want {want}");
+                    assert!(
+                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()) * (inputs as f64).sqrt(),
+                        "out={out} ks={ks:?} n={n}: y[{o}][{i}] = {got}, want {want}"
+                    );
                 }
             }
         }
     }
-
 }

@@ -126,7 +126,8 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
         let w = finite_or_zero(T::max_of(&v));
         ev.copy_from_slice(&v);
         T::exp_shifted_sum(&mut ev, w);
-        let (up, pp, sp) = (SharedMut(u.as_mut_ptr()), SharedMut(partial.as_mut_ptr()), SharedMut(unit_shift.as_mut_ptr()));
+        let (up, pp, sp) =
+            (SharedMut(u.as_mut_ptr()), SharedMut(partial.as_mut_ptr()), SharedMut(unit_shift.as_mut_ptr()));
         let (v_ref, ev_ref) = (&v, &ev);
         for_each_unit(units, |unit| {
             let (lo, hi) = (unit * ROW_CHUNK, rows.min((unit + 1) * ROW_CHUNK));
