@@ -126,6 +126,14 @@ def build_model(stages: int) -> OpenGlueReference:
                              side_info_method="scale_rotation")
 
 
+def frozen_modules(model: OpenGlueReference, first_trained_stage: int) -> list:
+    """The modules ``--train-from-stage`` freezes: the keypoint encoder and the self and cross layers of the
+    stages before ``first_trained_stage`` (stage s is layers 2s and 2s + 1); none for 0."""
+    if first_trained_stage == 0:
+        return []
+    return [model.positional_encoding] + list(model.attention_gnn.layers[: 2 * first_trained_stage])
+
+
 def usable_pairs(data, min_keypoints=None) -> np.ndarray:
     """Indices of the pairs whose two images both have at least ``min_keypoints`` keypoints (default: the
     dataset's full count, so that a batch needs no truncation; about 92% of pairs at 512 keypoints, 78% at 1024).
@@ -197,6 +205,12 @@ def main():
     ap.add_argument("--snapshots", action="store_true",
                     help="keep a copy of every checkpoint as <run>/snap_<step>.pt (about 25 MB each at D = 128)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-from-stage", type=int, default=0,
+                    help="freeze the keypoint encoder and GNN stages below this one (their parameters get no "
+                         "gradient and their BatchNorms use their running statistics, as at inference); the "
+                         "stages from it on, the final projection, mix_coefs and the dustbin train. With stages "
+                         "appended by expand_stages.py (e.g. 6 of 9), only the new stages learn, and the backward "
+                         "pass stops at the first of them")
     ap.add_argument("--init-gain", type=float, default=35.0, help="descriptor_init gain (fresh runs)")
     ap.add_argument("--init-dustbin", type=float, default=22.0, help="descriptor_init dustbin score (fresh runs)")
     ap.add_argument("--init", default=None,
@@ -219,7 +233,12 @@ def main():
     ckpt_path = os.path.join(args.run, "checkpoint.pt")
     torch.manual_seed(args.seed)
     model = build_model(args.stages)
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    if not 0 <= args.train_from_stage < args.stages:
+        raise SystemExit(f"--train-from-stage {args.train_from_stage}: expected 0 <= it < --stages ({args.stages})")
+    frozen = frozen_modules(model, args.train_from_stage)
+    for mod in frozen:
+        mod.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=args.lr)
     step = 0
     rng = np.random.default_rng(args.seed)
     if os.path.exists(ckpt_path):
@@ -269,6 +288,8 @@ def main():
     last_ckpt = time.time()
     t0, seen, run_loss, run_n = time.time(), 0, 0.0, 0
     model.train()
+    for mod in frozen:
+        mod.eval()
     while step < args.steps:
         if step % 100 == 0:  # pick up shards the dataset builder added meanwhile
             fresh = len(glob.glob(os.path.join(args.data, "shard_*.npz")))
