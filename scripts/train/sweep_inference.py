@@ -85,6 +85,10 @@ def main():
                     help="shrink each photo to this many pixels on its long side first (photos.shrink_to), so that "
                          "the 640 x 480 pairs are upsampled crops as the held-out photos' are")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rust", action="store_true",
+                    help="score the shipped settings with the binary's `openglue match-features --weights` (f32, as "
+                         "`openglue match` computes; the network's depth read from the weights, --stages unused) "
+                         "instead of the PyTorch reference: a few times faster, for choosing between models")
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help="comma-separated names from VARIANTS (default all); 'shipped' alone scores a model cheaply")
     args = ap.parse_args()
@@ -92,12 +96,15 @@ def main():
     unknown = [v for v in chosen if v not in VARIANTS]
     if unknown or not chosen:
         raise SystemExit(f"--variants {args.variants!r}: unknown {unknown}; expected names from {list(VARIANTS)}")
+    if args.rust and chosen != ["shipped"]:
+        raise SystemExit("--rust scores the shipped settings only: pass --variants shipped")
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
 
-    model = build_model(args.stages)
-    model.load_state_dict({k: v.float() for k, v in load_tensors(args.weights).items()})
-    model.eval()
+    if not args.rust:
+        model = build_model(args.stages)
+        model.load_state_dict({k: v.float() for k, v in load_tensors(args.weights).items()})
+        model.eval()
 
     extractor = Ours(args.binary, args.weights, args.work, 2048)
 
@@ -134,6 +141,15 @@ def main():
                     for t in GRID:
                         counts[v][t][0].append(0)
                         counts[v][t][1].append(0)
+                continue
+            if args.rust:
+                m, conf = extractor.match(os.path.join(args.work, tag + "_a.safetensors"),
+                                          os.path.join(args.work, tag + "_b.safetensors"), tag)
+                good = correct(m[:, 0], m[:, 1])
+                for t in GRID:
+                    keep = conf > t
+                    counts["shipped"][t][0].append(int(good[keep].sum()))
+                    counts["shipped"][t][1].append(int(keep.sum()))
                 continue
             with torch.no_grad():
                 (k0, s0, d0, z0), (k1, s1, d1, z1) = [model.inputs({k: torch.from_numpy(v) for k, v in f.items()})
