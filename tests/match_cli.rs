@@ -289,6 +289,8 @@ fn bad_images_are_clear_errors_and_keep_existing_outputs() {
     let tiny = d.join("tiny.png");
     image::GrayImage::from_raw(1, 1, vec![7]).unwrap().save(&tiny).unwrap();
     fails_naming(&run_match(&tiny, &good, &[], &out), "tiny.png");
+    // A resize target below 2×2 is named as the cause, not the file.
+    fails_naming(&run_match(&good, &good, &["--resize", "1x5"], &out), "--resize 1x5 makes the image 1×5");
     fails_naming(&run_match(&good, &good, &["--max-pixels", "1000"], &out), "coffee_a.jpg");
     fails_naming(&run_match(&good, &good, &["--geometry", "essential"], &out), "--k0");
     // A malformed value is named as such, even without its partner flag.

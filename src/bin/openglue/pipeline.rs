@@ -181,10 +181,12 @@ pub fn extract(img: GrayImage, source: &str, settings: &ExtractSettings, rotatio
         img = rotate_ccw(&img, rotation);
     }
     if img.width < 2 || img.height < 2 {
-        return Err(Error::Io {
-            path: source.into(),
-            message: format!("image is {}×{}, expected at least 2×2 pixels", img.width, img.height),
-        });
+        // After --resize the size is the user's choice, not the file's: say which one is too small.
+        let what = match settings.resize {
+            Some((w, h)) => format!("--resize {w}x{h} makes the image {}×{}", img.width, img.height),
+            None => format!("image is {}×{}", img.width, img.height),
+        };
+        return Err(Error::Io { path: source.into(), message: format!("{what}, expected at least 2×2 pixels") });
     }
     let features = match settings.flavour {
         Flavour::SiftOpencv => {
