@@ -210,7 +210,8 @@ def main():
                          "gradient and their BatchNorms use their running statistics, as at inference); the "
                          "stages from it on, the final projection, mix_coefs and the dustbin train. With stages "
                          "appended by expand_stages.py (e.g. 6 of 9), only the new stages learn, and the backward "
-                         "pass stops at the first of them")
+                         "pass stops at the first of them. Pass the same value when resuming (the optimiser's "
+                         "state holds only the trained parameters)")
     ap.add_argument("--init-gain", type=float, default=35.0, help="descriptor_init gain (fresh runs)")
     ap.add_argument("--init-dustbin", type=float, default=22.0, help="descriptor_init dustbin score (fresh runs)")
     ap.add_argument("--init", default=None,
