@@ -121,6 +121,7 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
     let mut ev = vec![T::zero(); cols];
     let mut partial = vec![T::zero(); units * cols];
     let mut unit_shift = vec![T::zero(); units];
+    let mut factors = vec![T::zero(); units];
     for _ in 0..iters {
         // Rows: u_i = log_a_i − (r_i + w + ln Σ_j K_ij exp(v_j − w)).
         let w = finite_or_zero(T::max_of(&v));
@@ -161,7 +162,9 @@ fn scaling_domain<T: Real>(scores: ArrayView2<'_, T>, dustbin: T, iters: usize, 
         });
         // Columns: v_j = log_b_j − (w' + ln Σ_unit partial_unit,j exp(w_unit − w')).
         let w = finite_or_zero(T::max_of(&unit_shift));
-        let factors: Vec<T> = unit_shift.iter().map(|&s| (s - w).exp()).collect();
+        for (f, &s) in factors.iter_mut().zip(&unit_shift) {
+            *f = (s - w).exp();
+        }
         let vp = SharedMut(v.as_mut_ptr());
         let (u, partial) = (&u, &partial);
         for_each_unit(cols.div_ceil(COL_CHUNK), |unit| {
