@@ -88,7 +88,8 @@ def main():
     ap.add_argument("--rust", action="store_true",
                     help="score the shipped settings with the binary's `openglue match-features --weights` (f32, as "
                          "`openglue match` computes; the network's depth read from the weights, --stages unused) "
-                         "instead of the PyTorch reference: a few times faster, for choosing between models")
+                         "instead of the PyTorch reference: for choosing between models (nine stages, 20 pairs: 18 s "
+                         "against 53 s, the same score)")
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help="comma-separated names from VARIANTS (default all); 'shipped' alone scores a model cheaply")
     args = ap.parse_args()
