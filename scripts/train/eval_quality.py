@@ -15,7 +15,12 @@ Methods (all with 2048 keypoints per image):
     (mutual argmax of the log assignment, confidence > threshold; default 0.2, swept for the precision curve);
   * ``smnn_cv2``: cv2.SIFT_create(nfeatures=2048) with OpenCV's default thresholds, RootSIFT, mutual nearest
     neighbour + Lowe ratio 0.8 (the paper's SMNN);
-  * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees.
+  * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees;
+  * ``smnn_imc``: the same mutual-NN + ratio 0.8 on cv2 SIFT as the Image Matching Challenge runs it for the paper's
+    SMNN rows (contrastThreshold = edgeThreshold = -10000, the 2048 strongest by response, RootSIFT) -- the model's
+    feature recipe without its NMS. Without NMS one image point can carry several keypoints (other orientations,
+    octaves), so its block also has ``distinct_correct_per_pair``: correct matches counted once per correspondence
+    (a correct match whose two keypoints both lie within 1 px of those of a match counted before is not counted).
 ``--photos unseen`` makes the same kind of pairs from the 62 validation photos of photos.VALIDATION (never trained
 on; ``--photos train`` uses training photos) for choosing snapshots and thresholds without touching the held-out set.
 The JSON's ``homography`` holds the summaries over all pairs, ``per_photo`` the same for each photo's pairs; each has
@@ -67,6 +72,28 @@ def smnn(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
     return np.stack([i[ok], nn01[ok]], 1)
 
 
+def cv2_sift_imc(img_rgb: np.ndarray, n: int = 2048):
+    """cv2 SIFT without contrast or edge rejection, the ``n`` strongest by response (ties in detection order), RootSIFT:
+    the Image Matching Challenge's SIFT for a keypoint budget, the features of the paper's SMNN rows."""
+    sift = cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000)
+    kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
+    if desc is None:
+        return np.zeros((0, 2)), np.zeros((0, 128))
+    keep = np.argsort(-np.array([k.response for k in kps]), kind="stable")[:n]
+    return np.array([kps[i].pt for i in keep], np.float64), rootsift(desc[keep].astype(np.float64))
+
+
+def distinct(k0: np.ndarray, k1: np.ndarray, m: np.ndarray, px: float = 1.0) -> int:
+    """How many of the matches ``m`` (K, 2) are distinct correspondences: in order, a match is counted unless both its
+    keypoints lie within ``px`` of those of a match counted before (duplicated keypoints of one image point)."""
+    a, b = np.zeros((0, 2)), np.zeros((0, 2))
+    for i, j in m:
+        if len(a) and np.any((np.linalg.norm(a - k0[i], axis=1) <= px) & (np.linalg.norm(b - k1[j], axis=1) <= px)):
+            continue
+        a, b = np.vstack([a, k0[i]]), np.vstack([b, k1[j]])
+    return len(a)
+
+
 def cv2_sift(img_rgb: np.ndarray, n: int = 2048):
     sift = cv2.SIFT_create(nfeatures=n)
     kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
@@ -76,15 +103,16 @@ def cv2_sift(img_rgb: np.ndarray, n: int = 2048):
 
 
 class Ours:
-    def __init__(self, binary, weights, work, max_keypoints):
+    def __init__(self, binary, weights, work, max_keypoints, nms_diameter=9.0):
         self.binary, self.weights, self.work, self.k = binary, weights, work, max_keypoints
+        self.nms = nms_diameter
 
     def features(self, name, img_rgb):
         ip = os.path.join(self.work, name + ".png")
         fp = os.path.join(self.work, name + ".safetensors")
         cv2.imwrite(ip, cv2.cvtColor(img_rgb, cv2.COLOR_RGB2BGR))
         subprocess.run([self.binary, "extract", ip, "--features", "sift-opencv", "--max-keypoints", str(self.k),
-                        "--output", fp], check=True, stdout=subprocess.DEVNULL)
+                        "--nms-diameter", str(self.nms), "--output", fp], check=True, stdout=subprocess.DEVNULL)
         return fp
 
     def match(self, f0, f1, tag):
@@ -112,10 +140,13 @@ def verify(binary, work, tag, k0, k1, m, px, model="homography"):
     return np.array(j["inliers"], bool) if j["found"] else np.zeros(len(m), bool)
 
 
-def summarise(correct, total):
+def summarise(correct, total, distinct_correct=None):
     correct, total = np.array(correct, float), np.array(total, float)
-    return {"pairs": len(correct), "correct_per_pair": float(correct.mean()), "matches_per_pair": float(total.mean()),
-            "precision": float(correct.sum() / max(total.sum(), 1))}
+    out = {"pairs": len(correct), "correct_per_pair": float(correct.mean()), "matches_per_pair": float(total.mean()),
+           "precision": float(correct.sum() / max(total.sum(), 1))}
+    if distinct_correct is not None:
+        out["distinct_correct_per_pair"] = float(np.mean(distinct_correct))
+    return out
 
 
 def at_precision(curve, target=0.95):
@@ -140,10 +171,13 @@ def at_precision(curve, target=0.95):
 
 
 def headline(block):
-    """Adds ``openglue_at_95`` (see at_precision) and its ratio to SMNN on the same features to a result block."""
+    """Adds ``openglue_at_95`` (see at_precision) and its ratios to SMNN on the same features (and on the IMC features,
+    where the block has them) to a result block."""
     at = at_precision(block["openglue"])
     if at is not None:
         at["ratio_to_smnn_same"] = at["correct_per_pair"] / max(block["smnn_same"]["correct_per_pair"], 1e-12)
+        if "smnn_imc" in block:
+            at["ratio_to_smnn_imc"] = at["correct_per_pair"] / max(block["smnn_imc"]["correct_per_pair"], 1e-12)
     block["openglue_at_95"] = at
     return block
 
@@ -156,6 +190,9 @@ def main():
     ap.add_argument("--pairs-per-photo", type=int, default=20)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--px", type=float, default=3.0)
+    ap.add_argument("--nms-diameter", type=float, default=9.0,
+                    help="NMS diameter of the model's features (`openglue extract --nms-diameter`; 9 is OpenGlue's and "
+                         "what the model trains on, 0 disables it); smnn_same uses the same features")
     ap.add_argument("--out", default=None)
     ap.add_argument("--photos", choices=("heldout", "train", "unseen"), default="heldout",
                     help="heldout: the quality measurement; train: a validation set from the training photos "
@@ -176,11 +213,13 @@ def main():
                          "is 1)")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
-    ours = Ours(args.binary, args.weights, args.work, args.max_keypoints)
+    ours = Ours(args.binary, args.weights, args.work, args.max_keypoints, args.nms_diameter)
     spec = PairSpec(size=(640, 480))
 
-    rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
-    verified = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], [])}
+    rows = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], []),
+            "smnn_imc": ([], [], [])}
+    verified = {"openglue": {t: ([], []) for t in THRESHOLDS}, "smnn_cv2": ([], []), "smnn_same": ([], []),
+                "smnn_imc": ([], [])}
     pair_photo = []  # the photo of each pair, for the per-photo breakdown
     if args.photos == "heldout":
         names = [n for n in photos.HELD_OUT if not n.startswith("motorcycle")]
@@ -222,23 +261,33 @@ def main():
             gc = ok(mc, ca, cb)
             rows["smnn_cv2"][0].append(int(gc.sum()))
             rows["smnn_cv2"][1].append(len(mc))
+            (ia, ea), (ib, eb) = cv2_sift_imc(a, args.max_keypoints), cv2_sift_imc(b, args.max_keypoints)
+            mi = smnn(ea, eb)
+            gi = ok(mi, ia, ib)
+            rows["smnn_imc"][0].append(int(gi.sum()))
+            rows["smnn_imc"][1].append(len(mi))
+            rows["smnn_imc"][2].append(distinct(ia, ib, mi[gi]))
             if args.verify:
-                for key, mm, gg, k0, k1 in (("smnn_same", ms, g, ka, kb), ("smnn_cv2", mc, gc, ca, cb)):
+                for key, mm, gg, k0, k1 in (("smnn_same", ms, g, ka, kb), ("smnn_cv2", mc, gc, ca, cb),
+                                            ("smnn_imc", mi, gi, ia, ib)):
                     inl = verify(args.binary, args.work, tag, k0, k1, mm, args.verify_px)
                     verified[key][0].append(int(gg[inl].sum()))
                     verified[key][1].append(int(inl.sum()))
             print(f"{tag}: openglue@0.2 {rows['openglue'][0.2][0][-1]}/{rows['openglue'][0.2][1][-1]}  "
                   f"smnn_cv2 {rows['smnn_cv2'][0][-1]}/{rows['smnn_cv2'][1][-1]}  "
-                  f"smnn_same {rows['smnn_same'][0][-1]}/{rows['smnn_same'][1][-1]}", flush=True)
+                  f"smnn_same {rows['smnn_same'][0][-1]}/{rows['smnn_same'][1][-1]}  "
+                  f"smnn_imc {rows['smnn_imc'][0][-1]}/{rows['smnn_imc'][1][-1]}", flush=True)
     result = {"homography": {
         "openglue": {f"{t:.2f}": summarise(*rows["openglue"][t]) for t in THRESHOLDS},
-        "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"])}}
+        "smnn_cv2": summarise(*rows["smnn_cv2"]), "smnn_same": summarise(*rows["smnn_same"]),
+        "smnn_imc": summarise(*rows["smnn_imc"])}}
     headline(result["homography"])
     if args.verify:
         result["verify_px"] = args.verify_px
         result["homography_verified"] = headline({
             "openglue": {f"{t:.2f}": summarise(*verified["openglue"][t]) for t in THRESHOLDS},
-            "smnn_cv2": summarise(*verified["smnn_cv2"]), "smnn_same": summarise(*verified["smnn_same"])})
+            "smnn_cv2": summarise(*verified["smnn_cv2"]), "smnn_same": summarise(*verified["smnn_same"]),
+            "smnn_imc": summarise(*verified["smnn_imc"])})
 
     def of_photo(pair_rows, name):
         return [[v for v, n in zip(col, pair_photo) if n == name] for col in pair_rows]
@@ -246,9 +295,11 @@ def main():
     result["per_photo"] = {name: headline({
         "openglue": {f"{t:.2f}": summarise(*of_photo(rows["openglue"][t], name)) for t in THRESHOLDS},
         "smnn_cv2": summarise(*of_photo(rows["smnn_cv2"], name)),
-        "smnn_same": summarise(*of_photo(rows["smnn_same"], name))}) for name in dict.fromkeys(pair_photo)}
+        "smnn_same": summarise(*of_photo(rows["smnn_same"], name)),
+        "smnn_imc": summarise(*of_photo(rows["smnn_imc"], name))}) for name in dict.fromkeys(pair_photo)}
 
     result["weights"] = args.weights
+    result["nms_diameter"] = args.nms_diameter
     result["photos"] = args.photos
     if args.no_stereo or args.photos != "heldout":
         return finish(result, args.out)
@@ -284,6 +335,11 @@ def main():
     mc = smnn(dl, dr)
     good, known = stereo_ok(mc, cl, cr)
     stereo["smnn_cv2"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum())}
+    (il, el), (ir, er) = cv2_sift_imc(left, args.max_keypoints), cv2_sift_imc(right, args.max_keypoints)
+    mi = smnn(el, er)
+    good, known = stereo_ok(mi, il, ir)
+    stereo["smnn_imc"] = {"correct": int(good.sum()), "with_ground_truth": int(known.sum()),
+                          "distinct_correct": distinct(il, ir, mi[good])}
     result["stereo_motorcycle"] = stereo
     if args.verify:  # the stereo pair is not a homography: verified by a fundamental matrix, as `openglue match` does
         def verified_counts(mm, k0, k1, tag):
@@ -293,7 +349,8 @@ def main():
 
         result["stereo_motorcycle_verified"] = {
             "openglue": {f"{t:.2f}": verified_counts(m[sc > t], kl, kr, "moto") for t in THRESHOLDS},
-            "smnn_same": verified_counts(ms, kl, kr, "moto"), "smnn_cv2": verified_counts(mc, cl, cr, "moto")}
+            "smnn_same": verified_counts(ms, kl, kr, "moto"), "smnn_cv2": verified_counts(mc, cl, cr, "moto"),
+            "smnn_imc": verified_counts(mi, il, ir, "moto")}
     finish(result, args.out)
 
 
