@@ -73,8 +73,10 @@ def smnn(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
 
 
 def cv2_sift_imc(img_rgb: np.ndarray, n: int = 2048):
-    """cv2 SIFT without contrast or edge rejection, the ``n`` strongest by response (ties in detection order), RootSIFT:
-    the Image Matching Challenge's SIFT for a keypoint budget, the features of the paper's SMNN rows."""
+    """cv2 SIFT without contrast or edge rejection, the ``n`` strongest by response, RootSIFT: the Image Matching
+    Challenge's SIFT for a keypoint budget (its ``sift-lowth`` keypoints), the features of the paper's SMNN rows. Ties
+    (a point's keypoints of other orientations share its response) stay in detection order, where the benchmark's
+    sort reverses them: the two can differ only in which tied keypoint the cut at ``n`` keeps."""
     sift = cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000)
     kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
     if desc is None:
