@@ -14,7 +14,7 @@ Methods (all with 2048 keypoints per image):
   * ``openglue``: `openglue extract --features sift-opencv` (NMS 9, RootSIFT) + `openglue match-features`
     (mutual argmax of the log assignment, confidence > threshold; default 0.2, swept for the precision curve);
   * ``smnn_cv2``: cv2.SIFT_create(nfeatures=2048) with OpenCV's default thresholds, RootSIFT, mutual nearest
-    neighbour + Lowe ratio 0.8 (the paper's SMNN);
+    neighbour + Lowe ratio 0.8 (the issue's "OpenCV SIFT 2048" taken literally: cv2's detection thresholds);
   * ``smnn_same``: the same mutual-NN + ratio 0.8 on exactly the features the model sees;
   * ``smnn_imc``: the same mutual-NN + ratio 0.8 on cv2 SIFT as the Image Matching Challenge runs it for the paper's
     SMNN rows (contrastThreshold = edgeThreshold = -10000, the 2048 strongest by response, RootSIFT) -- the model's
