@@ -72,36 +72,38 @@ def smnn(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
     return np.stack([i[ok], nn01[ok]], 1)
 
 
+def _cv2_rootsift(sift, img_rgb: np.ndarray, n=None):
+    """Detect and describe with a cv2 SIFT object -> (K, 2) keypoints (x, y), (K, 128) RootSIFT; with ``n``, only the
+    ``n`` strongest by response (ties in detection order)."""
+    kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
+    if desc is None:
+        return np.zeros((0, 2)), np.zeros((0, 128))
+    keep = np.arange(len(kps)) if n is None else np.argsort(-np.array([k.response for k in kps]), kind="stable")[:n]
+    return np.array([kps[i].pt for i in keep], np.float64), rootsift(desc[keep].astype(np.float64))
+
+
+def cv2_sift(img_rgb: np.ndarray, n: int = 2048):
+    """cv2 SIFT with its default thresholds, keeping its own ``n`` best (``nfeatures``), RootSIFT."""
+    return _cv2_rootsift(cv2.SIFT_create(nfeatures=n), img_rgb)
+
+
 def cv2_sift_imc(img_rgb: np.ndarray, n: int = 2048):
     """cv2 SIFT without contrast or edge rejection, the ``n`` strongest by response, RootSIFT: the Image Matching
     Challenge's SIFT for a keypoint budget (its ``sift-lowth`` keypoints), the features of the paper's SMNN rows. Ties
     (a point's keypoints of other orientations share its response) stay in detection order, where the benchmark's
     sort reverses them: the two can differ only in which tied keypoint the cut at ``n`` keeps."""
-    sift = cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000)
-    kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
-    if desc is None:
-        return np.zeros((0, 2)), np.zeros((0, 128))
-    keep = np.argsort(-np.array([k.response for k in kps]), kind="stable")[:n]
-    return np.array([kps[i].pt for i in keep], np.float64), rootsift(desc[keep].astype(np.float64))
+    return _cv2_rootsift(cv2.SIFT_create(contrastThreshold=-10000, edgeThreshold=-10000), img_rgb, n)
 
 
 def distinct(k0: np.ndarray, k1: np.ndarray, m: np.ndarray, px: float = 1.0) -> int:
     """How many of the matches ``m`` (K, 2) are distinct correspondences: in order, a match is counted unless both its
     keypoints lie within ``px`` of those of a match counted before (duplicated keypoints of one image point)."""
-    a, b = np.zeros((0, 2)), np.zeros((0, 2))
+    a, b, n = np.empty((len(m), 2)), np.empty((len(m), 2)), 0  # the keypoints of the matches counted so far
     for i, j in m:
-        if len(a) and np.any((np.linalg.norm(a - k0[i], axis=1) <= px) & (np.linalg.norm(b - k1[j], axis=1) <= px)):
+        if np.any((np.linalg.norm(a[:n] - k0[i], axis=1) <= px) & (np.linalg.norm(b[:n] - k1[j], axis=1) <= px)):
             continue
-        a, b = np.vstack([a, k0[i]]), np.vstack([b, k1[j]])
-    return len(a)
-
-
-def cv2_sift(img_rgb: np.ndarray, n: int = 2048):
-    sift = cv2.SIFT_create(nfeatures=n)
-    kps, desc = sift.detectAndCompute(cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY), None)
-    if desc is None:
-        return np.zeros((0, 2)), np.zeros((0, 128))
-    return np.array([k.pt for k in kps], np.float64), rootsift(desc.astype(np.float64))
+        a[n], b[n], n = k0[i], k1[j], n + 1
+    return n
 
 
 class Ours:
