@@ -7,11 +7,11 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use openglue::core::SplitMix64;
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
 use openglue::geometry::solvers::{self, Point};
 use openglue::geometry::{fivept, pose};
-use openglue::nn::weights::random::SplitMix64;
 
 fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
     let w = [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)];

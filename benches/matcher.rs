@@ -13,8 +13,9 @@
 
 use std::time::Instant;
 
+use openglue::core::SplitMix64;
 use openglue::features::{laf::laf_from_center_scale_ori, Features, SideInfoMethod};
-use openglue::nn::weights::random::{random_state_dict, SplitMix64};
+use openglue::nn::weights::random::random_state_dict;
 use openglue::nn::{MatcherConfig, OpenGlue};
 
 const CONFIGS: [(usize, usize); 5] = [(128, 512), (128, 1024), (128, 2048), (256, 1024), (256, 2048)];

@@ -15,7 +15,7 @@ fn main() {
         .find(|a| !a.starts_with('-'))
         .unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/sift/coffee.png").to_string());
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
-    let img = openglue::image_io::decode_gray_opencv(&bytes, &path, u64::MAX).unwrap();
+    let img = openglue::io::image::decode_gray_opencv(&bytes, &path, u64::MAX).unwrap();
     let mut best = [f64::MAX; 4];
     for rep in 0..11 {
         let t0 = Instant::now();

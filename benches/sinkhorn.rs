@@ -8,8 +8,8 @@
 use std::time::Instant;
 
 use ndarray::Array2;
+use openglue::core::SplitMix64;
 use openglue::nn::sinkhorn::{log_optimal_transport, log_optimal_transport_log_domain};
-use openglue::nn::weights::random::SplitMix64;
 
 fn median(mut t: Vec<f64>) -> f64 {
     t.sort_by(|a, b| a.partial_cmp(b).unwrap());

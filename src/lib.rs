@@ -19,16 +19,10 @@
 //!   with `B = 1`), so a 1×1 convolution is one matrix product `W (C_out×C_in) · X (C_in×N)`;
 //! - angles are in radians unless a name says `_deg`.
 
-pub mod error;
+pub mod core;
 pub mod features;
 pub mod geometry;
-#[cfg(feature = "images")]
-pub mod image_io;
+pub mod io;
 pub mod nn;
-mod parallel;
-pub mod real;
-pub mod safetensors_io;
-pub mod simd;
 
-pub use error::{Error, Result};
-pub use real::Real;
+pub use self::core::{Error, GrayImage, Real, Result};

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use openglue::safetensors_io::read_safetensors;
+use openglue::io::safetensors::read_safetensors;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_openglue"))

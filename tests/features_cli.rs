@@ -4,9 +4,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use openglue::features::sift::{sift_opencv, GrayImage, SiftOpencvConfig};
+use openglue::features::sift::{sift_opencv, SiftOpencvConfig};
 use openglue::features::Features;
-use openglue::image_io::{decode_gray_opencv, resize_bilinear};
+use openglue::io::image::{decode_gray_opencv, resize_bilinear};
+use openglue::GrayImage;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_openglue"))

@@ -19,13 +19,14 @@ use openglue::features::laf::{laf_orientation, laf_scale};
 use openglue::features::sift::kornia::detect::{openglue_nms, Detection};
 use openglue::features::sift::kornia::patches::{PatchPyramid, PatchSampler};
 use openglue::features::sift::kornia::pyramid::{
-    gaussian_kernel2d_f32, gaussian_kernel_f32, pyramid_kernel, scale_space_kernels, Plane, ScaleSpace,
+    gaussian_kernel2d_f32, gaussian_kernel_f32, pyramid_kernel, scale_space_kernels, ScaleSpace,
 };
 use openglue::features::sift::kornia::sort::argsort_unstable;
 use openglue::features::sift::kornia::{describe, detect, orient};
-use openglue::features::sift::{sift_kornia, GrayImage, SiftKorniaConfig};
-use openglue::image_io::decode_gray_opencv;
-use openglue::safetensors_io::read_safetensors;
+use openglue::features::sift::{sift_kornia, SiftKorniaConfig};
+use openglue::io::image::decode_gray_opencv;
+use openglue::io::safetensors::read_safetensors;
+use openglue::GrayImage;
 use proptest::prelude::*;
 
 const IMAGES: [&str; 3] = ["camera", "coffee", "synthetic_kornia"];
@@ -63,8 +64,8 @@ fn input(name: &str) -> GrayImage {
     img
 }
 
-fn plane(img: &GrayImage) -> Plane {
-    Plane { w: img.width, h: img.height, data: img.pixels.clone() }
+fn plane(img: &GrayImage) -> GrayImage {
+    img.clone()
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -72,11 +73,11 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
-fn crops(p: &Plane) -> Vec<f32> {
+fn crops(p: &GrayImage) -> Vec<f32> {
     let c = 16;
-    let (y0, x0) = ((p.h - c) / 2, (p.w - c) / 2);
+    let (y0, x0) = ((p.height - c) / 2, (p.width - c) / 2);
     let mut out = Vec::with_capacity(3 * c * c);
-    for (oy, ox) in [(0, 0), (y0, x0), (p.h - c, p.w - c)] {
+    for (oy, ox) in [(0, 0), (y0, x0), (p.height - c, p.width - c)] {
         for y in oy..oy + c {
             out.extend_from_slice(&p.row(y)[ox..ox + c]);
         }
@@ -118,7 +119,11 @@ fn pyramid_and_dog_levels_match_kornia_within_1e4() {
         let mut worst_stat = 0f64;
         while let Some(oct) = ss.next_octave() {
             let shape = f.f64(&format!("oct{o}_shape"));
-            assert_eq!((oct.levels[0].h, oct.levels[0].w), (shape[0] as usize, shape[1] as usize), "{name} oct {o}");
+            assert_eq!(
+                (oct.levels[0].height, oct.levels[0].width),
+                (shape[0] as usize, shape[1] as usize),
+                "{name} oct {o}"
+            );
             let stats = f.f64(&format!("oct{o}_stats"));
             let n = stats.len() / 2;
             for (l, p) in oct.levels.iter().chain(&oct.dog).enumerate() {
@@ -127,9 +132,9 @@ fn pyramid_and_dog_levels_match_kornia_within_1e4() {
                 assert!(d <= 1e-4, "{name} {key}: {d}");
                 worst = worst.max(d);
                 // Whole-plane sums (f64): mean difference within 1e-6 per pixel.
-                let px = (p.w * p.h) as f64;
-                let sum: f64 = p.data.iter().map(|&v| v as f64).sum();
-                let sum_abs: f64 = p.data.iter().map(|&v| (v as f64).abs()).sum();
+                let px = (p.width * p.height) as f64;
+                let sum: f64 = p.pixels.iter().map(|&v| v as f64).sum();
+                let sum_abs: f64 = p.pixels.iter().map(|&v| (v as f64).abs()).sum();
                 let ds = ((sum - stats[l]) / px).abs().max(((sum_abs - stats[n + l]) / px).abs());
                 assert!(ds <= 1e-6, "{name} {key}: plane mean differs by {ds}");
                 worst_stat = worst_stat.max(ds);
@@ -336,7 +341,7 @@ proptest! {
         w in 20usize..120, h in 20usize..120, v in 0.0f32..1.0,
         x in 0.0f32..1.0, y in 0.0f32..1.0, s in 0.5f32..80.0, theta in -3.2f32..3.2,
     ) {
-        let img = Plane { w, h, data: vec![v; w * h] };
+        let img = GrayImage { width: w, height: h, pixels: vec![v; w * h] };
         let pyr = PatchPyramid::new(&img, 19);
         let laf = openglue::features::laf::laf_from_center_scale_ori([x * w as f32, y * h as f32], s, theta);
         for ps in [19usize, 41] {

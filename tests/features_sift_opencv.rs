@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 
 use openglue::features::laf::{laf_orientation, laf_scale};
 use openglue::features::sift::{normalise_descriptor, opencv_detect_and_compute, sift_opencv, SiftOpencvConfig};
-use openglue::image_io::decode_gray_opencv;
-use openglue::safetensors_io::read_safetensors;
+use openglue::io::image::decode_gray_opencv;
+use openglue::io::safetensors::read_safetensors;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/sift")

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use openglue::nn::weights::random::SplitMix64;
+use openglue::core::SplitMix64;
 
 fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_openglue")

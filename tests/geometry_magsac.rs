@@ -2,10 +2,10 @@
 
 mod common;
 
+use openglue::core::SplitMix64;
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
 use openglue::geometry::solvers::Point;
-use openglue::nn::weights::random::SplitMix64;
 
 use common::random_rotation as rotation;
 

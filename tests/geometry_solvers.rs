@@ -2,10 +2,10 @@
 
 mod common;
 
+use openglue::core::SplitMix64;
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::pose;
 use openglue::geometry::solvers::{self, Point};
-use openglue::nn::weights::random::SplitMix64;
 use proptest::prelude::*;
 
 use common::random_rotation as rotation;

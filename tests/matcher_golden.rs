@@ -8,10 +8,10 @@
 
 use std::path::{Path, PathBuf};
 
+use openglue::core::Tensor;
 use openglue::features::{Features, SideInfoMethod};
-use openglue::nn::weights::Tensor;
+use openglue::io::safetensors::read_safetensors;
 use openglue::nn::{AttentionKind, ConfigHints, OpenGlue};
-use openglue::safetensors_io::read_safetensors;
 use openglue::Real;
 
 struct Case {

@@ -4,10 +4,11 @@
 mod common;
 
 use ndarray::Array2;
+use openglue::core::SplitMix64;
 use openglue::features::{Features, SideInfoMethod};
 use openglue::nn::matches::extract_matches;
 use openglue::nn::sinkhorn::log_optimal_transport;
-use openglue::nn::weights::random::{random_state_dict, SplitMix64};
+use openglue::nn::weights::random::random_state_dict;
 use openglue::nn::{AttentionKind, MatcherConfig, OpenGlue};
 use proptest::prelude::*;
 

@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 
-use openglue::safetensors_io::{read_safetensors, write_safetensors, OwnedTensor};
+use openglue::io::safetensors::{read_safetensors, write_safetensors, OwnedTensor};
 
 fn tensors() -> Vec<(String, OwnedTensor)> {
     vec![

@@ -1,9 +1,10 @@
 //! Weight loading: config inference from shapes, and errors that name the file, the key, the
 //! expected and the found shape; safetensors conversion round trip.
 
+use openglue::core::Tensor;
 use openglue::features::SideInfoMethod;
 use openglue::nn::weights::random::random_state_dict;
-use openglue::nn::weights::{load_weights, save_safetensors, Tensor};
+use openglue::nn::weights::{load_weights, save_safetensors};
 use openglue::nn::{AttentionKind, ConfigHints, MatcherConfig, OpenGlue};
 
 fn config(attention: AttentionKind, heads: usize) -> MatcherConfig {

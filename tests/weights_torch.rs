@@ -7,9 +7,9 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use openglue::error::Error;
-use openglue::nn::weights::torch::pickle::{self, ObjId, Object, Pickle};
-use openglue::nn::weights::torch::{is_zip, read_torch_checkpoint};
+use openglue::io::torch::pickle::{self, ObjId, Object, Pickle};
+use openglue::io::torch::{is_zip, read_torch_checkpoint};
+use openglue::Error;
 use proptest::prelude::*;
 use serde_json::{json, Value};
 

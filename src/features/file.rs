@@ -13,10 +13,10 @@
 
 use std::collections::HashMap;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
+use crate::core::tensor::Tensor;
 use crate::features::laf::Laf;
-use crate::nn::weights::Tensor;
-use crate::safetensors_io::{read_safetensors, write_safetensors, OwnedTensor};
+use crate::io::safetensors::{read_safetensors, write_safetensors, OwnedTensor};
 
 /// One image's local features (see the module docs for the file layout).
 #[derive(Debug, Clone, PartialEq)]

@@ -15,8 +15,8 @@
 //! The side information of a keypoint is `[response, geometry…]`; with OpenGlue's optional
 //! `log_transform_response` the response is replaced by `log(response + 0.1)`.
 
-use crate::error::{Error, Result};
-use crate::real::Real;
+use crate::core::error::{Error, Result};
+use crate::core::real::Real;
 
 /// How LAF geometry enters the positional encoder (OpenGlue's `laf_to_sideinfo_method`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]

@@ -23,7 +23,7 @@
 
 use std::collections::HashMap;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// Greedy radius NMS (see the module docs).
 ///

@@ -8,7 +8,7 @@
 //!   `x̃1ᵀ F x̃0 = 0`, `F = K1⁻ᵀ E K0⁻¹`; the homography `x̃1 ∼ H x̃0`;
 //! - poses: `X1 = R X0 + t`, `E = [t]ₓ R`;
 //! - 3×3 matrices are row-major [`linalg::Mat3`]; angles are radians unless a name ends in `_deg`;
-//! - everything is f64 and deterministic (no threads; seeded [`crate::nn::weights::random::SplitMix64`]).
+//! - everything is f64 and deterministic (no threads; seeded [`crate::core::rng::SplitMix64`]).
 //!
 //! Submodules: [`linalg`] (3×3 helpers, faer SVD/eigen), [`solvers`] (5-point essential, 7/8-point
 //! fundamental, DLT homography, weighted non-minimal fits, Hartley normalisation), [`pose`]

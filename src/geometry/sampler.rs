@@ -9,7 +9,7 @@
 //! with `T_N = 200 000`: sample `t ∈ (T'_{n−1}, T'_n]` is `m − 1` random points of the first `n − 1`
 //! plus the n-th point; once `n = N` (or after `T_N` samples) samples are uniform over all points.
 
-use crate::nn::weights::random::SplitMix64;
+use crate::core::rng::SplitMix64;
 
 /// Uniform integer in `0..n` (`n ≥ 1`) by rejection, free of modulo bias.
 pub fn below(rng: &mut SplitMix64, n: usize) -> usize {

@@ -24,9 +24,9 @@
 
 use ndarray::{s, Array2, ArrayView2};
 
-use crate::error::{Error, Result};
-use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::{with_scratch, Real};
+use crate::core::error::{Error, Result};
+use crate::core::parallel::{for_each_unit, SharedMut};
+use crate::core::real::{with_scratch, Real};
 
 /// Queries per work unit of softmax attention. Fixed, so that results do not depend on threads.
 pub const QUERY_TILE: usize = 128;

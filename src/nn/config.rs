@@ -14,10 +14,10 @@ use std::collections::BTreeSet;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
+use crate::core::tensor::StateDict;
 use crate::features::SideInfoMethod;
 use crate::nn::attention::AttentionKind;
-use crate::nn::weights::StateDict;
 
 /// Everything needed to build and run a matcher.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -17,11 +17,11 @@
 
 use ndarray::Array2;
 
-use crate::error::Result;
+use crate::core::error::Result;
+use crate::core::real::Real;
+use crate::core::tensor::StateDict;
 use crate::nn::attention::{Attention, AttentionKind};
 use crate::nn::layers::{matrix_from, Conv1x1, FeedForward};
-use crate::nn::weights::StateDict;
-use crate::real::Real;
 
 /// One message-passing layer (OpenGlue's `ResidualAttentionMessagePropagation`).
 #[derive(Debug, Clone)]

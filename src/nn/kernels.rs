@@ -125,8 +125,8 @@ pub fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize,
 #[allow(clippy::incompatible_msrv, clippy::needless_range_loop)]
 mod x86 {
     use super::*;
-    use crate::parallel::{for_each_unit, SharedMut};
-    use crate::real::with_scratch;
+    use crate::core::parallel::{for_each_unit, SharedMut};
+    use crate::core::real::with_scratch;
     use std::arch::x86_64::*;
 
     /// Channels per register block of the value product.

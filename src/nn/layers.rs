@@ -6,10 +6,10 @@
 
 use ndarray::{Array1, Array2, ArrayView2};
 
-use crate::error::{Error, Result};
-use crate::nn::weights::StateDict;
-use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::Real;
+use crate::core::error::{Error, Result};
+use crate::core::parallel::{for_each_unit, SharedMut};
+use crate::core::real::Real;
+use crate::core::tensor::StateDict;
 
 /// Points per work unit of the point-wise layers: fixed, so that results do not depend on threads.
 pub(crate) const POINT_CHUNK: usize = 256;

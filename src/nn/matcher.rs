@@ -17,7 +17,10 @@
 
 use ndarray::{Array1, Array2};
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
+use crate::core::parallel::{for_each_unit, SharedMut};
+use crate::core::real::Real;
+use crate::core::tensor::StateDict;
 use crate::features::laf::push_side_info;
 use crate::features::Features;
 use crate::nn::config::{ConfigHints, MatcherConfig};
@@ -25,9 +28,7 @@ use crate::nn::gnn::AttentionalGnn;
 use crate::nn::layers::{Conv1x1, FeedForward, POINT_CHUNK};
 use crate::nn::matches::{extract_matches, Matches};
 use crate::nn::sinkhorn::log_optimal_transport;
-use crate::nn::weights::{load_weights, StateDict};
-use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::Real;
+use crate::nn::weights::load_weights;
 
 /// An OpenGlue matcher with its weights, computing in `T`.
 #[derive(Debug, Clone)]

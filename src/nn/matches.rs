@@ -10,7 +10,7 @@
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
-use crate::real::Real;
+use crate::core::real::Real;
 
 /// Matches in both directions with their confidences.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -44,8 +44,8 @@
 
 use ndarray::{Array2, ArrayView2};
 
-use crate::parallel::{for_each_unit, SharedMut};
-use crate::real::{finite_or_zero, with_scratch, Real};
+use crate::core::parallel::{for_each_unit, SharedMut};
+use crate::core::real::{finite_or_zero, with_scratch, Real};
 
 /// Rows per work unit of the row updates, columns per work unit of the column updates. In the log
 /// domain a column unit reads its `rows × COL_CHUNK` strip twice (maximum, then sum), so the strip

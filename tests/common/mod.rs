@@ -1,8 +1,8 @@
 //! Shared helpers of the integration tests.
 
+use openglue::core::SplitMix64;
 use openglue::features::laf::laf_from_center_scale_ori;
 use openglue::features::Features;
-use openglue::nn::weights::random::SplitMix64;
 
 /// `n` random keypoints in a 960×720 image with random LAFs (scale 2–30 px, any orientation),
 /// responses in [0, magnitude) and Gaussian descriptors of standard deviation `magnitude`.

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use clap::Args;
-use openglue::image_io::DEFAULT_MAX_PIXELS;
+use openglue::io::image::DEFAULT_MAX_PIXELS;
 use openglue::Error;
 
 use crate::common::{check_outputs, read, write_atomic};

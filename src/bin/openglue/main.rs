@@ -19,9 +19,9 @@ mod viz;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use common::{check_outputs, read, write_atomic};
 use openglue::features::Features;
+use openglue::io::safetensors::{write_safetensors, OwnedTensor};
 use openglue::nn::weights::{load_weights, save_safetensors};
 use openglue::nn::{AttentionKind, ConfigHints, MatcherConfig, OpenGlue};
-use openglue::safetensors_io::{write_safetensors, OwnedTensor};
 use openglue::{Error, Real};
 use serde::Serialize;
 

@@ -48,7 +48,7 @@ use openglue::features::Features;
 use openglue::geometry::linalg::{self, Mat3};
 use openglue::geometry::metrics;
 use openglue::geometry::solvers::Point;
-use openglue::safetensors_io::read_safetensors;
+use openglue::io::safetensors::read_safetensors;
 use openglue::Error;
 use serde::Serialize;
 

@@ -11,14 +11,15 @@
 use std::time::Instant;
 
 use clap::ValueEnum;
-use openglue::features::sift::{sift_kornia, sift_opencv, GrayImage, SiftKorniaConfig, SiftOpencvConfig};
+use openglue::features::sift::{sift_kornia, sift_opencv, SiftKorniaConfig, SiftOpencvConfig};
 use openglue::features::{Features, SideInfoMethod};
 use openglue::geometry::linalg::Mat3;
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
 use openglue::geometry::solvers::Point;
-use openglue::image_io::{decode_gray_opencv, resize_bilinear};
+use openglue::io::image::{decode_gray_opencv, resize_bilinear};
 use openglue::nn::{ConfigHints, OpenGlue};
 use openglue::Error;
+use openglue::GrayImage;
 use serde::{Deserialize, Serialize};
 
 /// The default model, embedded in the binary (D = 128, 6 stages, 4 heads, softmax, scale_rotation
@@ -242,7 +243,7 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub match_threshold: Option<f64>,
     /// Refuse images (and resize targets) with more than P pixels.
-    #[arg(long, default_value_t = openglue::image_io::DEFAULT_MAX_PIXELS)]
+    #[arg(long, default_value_t = openglue::io::image::DEFAULT_MAX_PIXELS)]
     pub max_pixels: u64,
 }
 

@@ -28,45 +28,11 @@ pub mod kornia;
 pub mod opencv;
 pub mod pyramid;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
+pub use crate::core::image::GrayImage;
 use crate::features::file::Features;
 use crate::features::laf::laf_from_center_scale_ori;
 use crate::features::nms::order_by_response;
-
-/// A grey image: row-major `(height, width)` values, pixel `(x, y)` at `pixels[y·width + x]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GrayImage {
-    pub width: usize,
-    pub height: usize,
-    pub pixels: Vec<f32>,
-}
-
-impl GrayImage {
-    /// Checks `pixels.len() == width·height`, `width, height ≥ 1` and finite values.
-    pub fn validate(&self, what: &str) -> Result<()> {
-        if self.width == 0 || self.height == 0 {
-            return Err(Error::invalid(
-                what,
-                format!("image is {}×{}, expected at least 1×1", self.width, self.height),
-            ));
-        }
-        if self.width.checked_mul(self.height) != Some(self.pixels.len()) {
-            return Err(Error::invalid(
-                what,
-                format!(
-                    "{} pixels for a {}×{} image, expected width·height",
-                    self.pixels.len(),
-                    self.width,
-                    self.height
-                ),
-            ));
-        }
-        if let Some(i) = self.pixels.iter().position(|v| !v.is_finite()) {
-            return Err(Error::invalid(what, format!("pixel #{i} is {}, expected a finite value", self.pixels[i])));
-        }
-        Ok(())
-    }
-}
 
 /// Parameters of OpenGlue's `OPENCV_SIFT` (config/features/sift_opencv.yaml defaults).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -163,7 +129,7 @@ impl Default for SiftKorniaConfig {
 /// [0, 1] (other finite values are processed as they are).
 pub fn sift_kornia(image: &GrayImage, config: &SiftKorniaConfig) -> Result<Features> {
     image.validate("sift-kornia input image")?;
-    let plane = kornia::pyramid::Plane { w: image.width, h: image.height, data: image.pixels.clone() };
+    let plane = kornia::pyramid::GrayImage { width: image.width, height: image.height, pixels: image.pixels.clone() };
     let (dets, slots) = kornia::detect(&plane, config.max_keypoints);
     let keep: Vec<usize> = if config.nms_diameter > 0 {
         kornia::detect::openglue_nms(&dets, slots, image.width, image.height, config.nms_diameter, config.max_keypoints)

@@ -42,9 +42,9 @@ use std::sync::Mutex;
 
 use super::pyramid::{
     block_extremes, cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, screen_row,
-    upsample2_linear, BufferPool, Plane,
+    upsample2_linear, BufferPool, GrayImage,
 };
-use crate::parallel::for_each_unit;
+use crate::core::parallel::for_each_unit;
 
 const N_LAYERS: usize = 3;
 const SIGMA: f32 = 1.6;
@@ -88,15 +88,15 @@ pub struct CvKeypoint {
 pub struct Pyramid {
     /// `gauss[o][i]` is Gaussian image `i + 1` of octave `o`, `i in 0..L`: the layers `1..=L` that
     /// orientation and descriptor read (images `0`, `L + 1` and `L + 2` only feed the DoG).
-    gauss: Vec<Vec<Plane>>,
+    gauss: Vec<Vec<GrayImage>>,
     /// `dog[o][i] = G_{i+1} − G_i`, `i in 0..L+2`.
-    pub dog: Vec<Vec<Plane>>,
+    pub dog: Vec<Vec<GrayImage>>,
 }
 
 impl Pyramid {
     /// Gaussian image `layer` (`1..=L`) of octave `o`.
     #[inline]
-    pub fn gaussian(&self, o: usize, layer: usize) -> &Plane {
+    pub fn gaussian(&self, o: usize, layer: usize) -> &GrayImage {
         &self.gauss[o][layer - 1]
     }
 }
@@ -104,12 +104,12 @@ impl Pyramid {
 /// Builds OpenCV's Gaussian and DoG pyramids from an 8-bit-valued grey image (row-major
 /// `(h, w)`, values 0..255 as f32). `w, h ≥ 1`.
 pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
-    let src = Plane { w, h, data: pixels.to_vec() };
+    let src = GrayImage { width: w, height: h, pixels: pixels.to_vec() };
     let dbl = upsample2_linear(&src);
     let sig_diff = (SIGMA * SIGMA - INIT_SIGMA * INIT_SIGMA * 4.0).max(0.01).sqrt();
     let base = gaussian_blur(&dbl, sig_diff as f64);
     drop(dbl);
-    let n_oct = (cv_round((base.w.min(base.h) as f64).ln() / 2f64.ln() - 2.0) + 1).max(1) as usize;
+    let n_oct = (cv_round((base.width.min(base.height) as f64).ln() / 2f64.ln() - 2.0) + 1).max(1) as usize;
     let sigma = SIGMA as f64;
     let k = 2f64.powf(1.0 / N_LAYERS as f64);
     let mut sig = [sigma; N_LAYERS + 3];
@@ -119,15 +119,15 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
         *s = (total * total - prev * prev).sqrt();
     }
     let mut pool = BufferPool::default();
-    let mut gauss: Vec<Vec<Plane>> = Vec::with_capacity(n_oct);
-    let mut dog: Vec<Vec<Plane>> = Vec::with_capacity(n_oct);
+    let mut gauss: Vec<Vec<GrayImage>> = Vec::with_capacity(n_oct);
+    let mut dog: Vec<Vec<GrayImage>> = Vec::with_capacity(n_oct);
     let mut first = Some(base);
     for o in 0..n_oct {
         let start = if o == 0 {
             first.take().unwrap()
         } else {
             let prev = &gauss[o - 1][N_LAYERS - 1];
-            if prev.w < 2 || prev.h < 2 {
+            if prev.width < 2 || prev.height < 2 {
                 break;
             }
             downsample_nearest_half(prev)
@@ -143,10 +143,10 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
             if (1..=N_LAYERS).contains(&(i - 1)) {
                 kept.push(done);
             } else {
-                pool.give(done.data);
+                pool.give(done.pixels);
             }
         }
-        pool.give(current.data);
+        pool.give(current.pixels);
         gauss.push(kept);
         dog.push(diffs);
     }
@@ -186,7 +186,7 @@ fn round_f32(v: f32) -> i32 {
 /// Step 4 for the extremum at (layer, r, c) of octave `o`; returns the keypoint (octave
 /// coordinates ×2^o, before the halving) and the final integer (layer, r, c).
 fn adjust_local_extremum(
-    dog: &[Plane],
+    dog: &[GrayImage],
     o: usize,
     mut layer: usize,
     mut r: usize,
@@ -198,7 +198,7 @@ fn adjust_local_extremum(
     let cross_deriv_scale = img_scale * 0.25;
     let (mut xi, mut xr, mut xc) = (0f32, 0f32, 0f32);
     let mut i = 0;
-    let (w, h) = (dog[layer].w, dog[layer].h);
+    let (w, h) = (dog[layer].width, dog[layer].height);
     while i < MAX_INTERP_STEPS {
         let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
         let d = [
@@ -344,9 +344,9 @@ impl RowCopies {
     /// multiple of [`LANES`] (returned): `[row y from column x0 − 1 (padded + 2 values), row y − 1
     /// from x0, row y + 1 from x0]`. Values past `count` are whatever follows in the plane (the
     /// callers ignore those lanes). `1 ≤ x0`, `x0 + count < w`, `1 ≤ y < h − 1`.
-    fn get<'a>(&'a mut self, img: &'a Plane, y: usize, x0: usize, count: usize) -> ([&'a [f32]; 3], usize) {
+    fn get<'a>(&'a mut self, img: &'a GrayImage, y: usize, x0: usize, count: usize) -> ([&'a [f32]; 3], usize) {
         let padded = count.next_multiple_of(LANES);
-        let (w, data) = (img.w, &img.data[..]);
+        let (w, data) = (img.width, &img.pixels[..]);
         let (m0, u0, d0) = (y * w + x0 - 1, (y - 1) * w + x0, (y + 1) * w + x0);
         if d0 + padded <= data.len() {
             return ([&data[m0..m0 + padded + 2], &data[u0..u0 + padded], &data[d0..d0 + padded]], padded);
@@ -365,7 +365,7 @@ impl RowCopies {
 
 /// Step 5: the smoothed 36-bin histogram at integer `(x, y)`; returns its maximum.
 fn orientation_hist(
-    img: &Plane,
+    img: &GrayImage,
     x: usize,
     y: usize,
     radius: i64,
@@ -376,7 +376,7 @@ fn orientation_hist(
     let n = ORI_HIST_BINS;
     let expf_scale = -1.0f32 / (2.0 * sigma * sigma);
     let mut temp = [0f32; ORI_HIST_BINS + 4];
-    let (w, h) = (img.w as i64, img.h as i64);
+    let (w, h) = (img.width as i64, img.height as i64);
     let (x, y) = (x as i64, y as i64);
     for i in -radius..=radius {
         let yy = y + i;
@@ -416,7 +416,7 @@ fn orientation_hist(
     maxval
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// One row of orientation samples (a multiple of [`LANES`]): `rows = [row y (from column
     /// x0 − 1), row y − 1, row y + 1 (from x0)]`; sample `k` is column `x0 + k`, offset `j = j0 + k`
     /// from the centre, `i2 = i²`.
@@ -431,7 +431,7 @@ crate::simd::multiversion! {
                 let dx = mid[l + 2] - mid[l];
                 let dy = up[l] - dn[l];
                 let j = jb + LANE_INDEX[l];
-                let wgt = crate::real::exp_f32((i2 + j * j) * expf_scale);
+                let wgt = crate::core::real::exp_f32((i2 + j * j) * expf_scale);
                 ori[l] = fast_atan2_deg(dy, dx);
                 wmag[l] = wgt * (dx * dx + dy * dy).sqrt();
             }
@@ -456,8 +456,8 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
     const ROWS: usize = 32;
     let mut units = Vec::new();
     for (o, dog) in pyr.dog.iter().enumerate() {
-        let h = dog[0].h;
-        if h <= 2 * IMG_BORDER || dog[0].w <= 2 * IMG_BORDER {
+        let h = dog[0].height;
+        if h <= 2 * IMG_BORDER || dog[0].width <= 2 * IMG_BORDER {
             continue;
         }
         let mut r = IMG_BORDER;
@@ -470,7 +470,7 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
     for_each_unit(units.len(), |u| {
         let (o, r0, r1) = units[u];
         let dog = &pyr.dog[o];
-        let w = dog[0].w;
+        let w = dog[0].width;
         let mut out = Vec::new();
         // Per DoG layer, the max / min of the 3×3 block around each pixel of the current row.
         let mut hi = vec![vec![0f32; w]; N_LAYERS + 2];
@@ -602,7 +602,7 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
 /// The orientations are computed in parallel for the survivors of a first NMS pass that assumes
 /// every candidate has a peak (almost all do); the real pass then only looks them up, computing the
 /// few it still needs — the result depends only on the candidates, not on the threads.
-pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::error::Result<Vec<CvKeypoint>> {
+pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::core::error::Result<Vec<CvKeypoint>> {
     let cands = detect_candidates(pyr);
     let pts: Vec<[f32; 2]> = cands.iter().map(|c| halve(c.kp).pt).collect();
     let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
@@ -637,20 +637,20 @@ pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::error::Res
 
 /// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).
 #[inline]
-fn is_extremum(v: f32, c: usize, r: usize, cur: &Plane, prev: &Plane, next: &Plane) -> bool {
-    let w = cur.w;
+fn is_extremum(v: f32, c: usize, r: usize, cur: &GrayImage, prev: &GrayImage, next: &GrayImage) -> bool {
+    let w = cur.width;
     let idx = r * w + c;
     let offs = [idx - w - 1, idx - w, idx - w + 1, idx - 1, idx + 1, idx + w - 1, idx + w, idx + w + 1];
     if v > 0.0 {
-        offs.iter().all(|&i| v >= cur.data[i])
-            && v >= prev.data[idx]
-            && v >= next.data[idx]
-            && offs.iter().all(|&i| v >= prev.data[i] && v >= next.data[i])
+        offs.iter().all(|&i| v >= cur.pixels[i])
+            && v >= prev.pixels[idx]
+            && v >= next.pixels[idx]
+            && offs.iter().all(|&i| v >= prev.pixels[i] && v >= next.pixels[i])
     } else if v < 0.0 {
-        offs.iter().all(|&i| v <= cur.data[i])
-            && v <= prev.data[idx]
-            && v <= next.data[idx]
-            && offs.iter().all(|&i| v <= prev.data[i] && v <= next.data[i])
+        offs.iter().all(|&i| v <= cur.pixels[i])
+            && v <= prev.pixels[idx]
+            && v <= next.pixels[idx]
+            && offs.iter().all(|&i| v <= prev.pixels[i] && v <= next.pixels[i])
     } else {
         false
     }
@@ -671,7 +671,7 @@ pub fn describe(pyr: &Pyramid, kp: &CvKeypoint, dst: &mut [f32], scratch: &mut S
     calc_descriptor(img, ptf, angle, size * 0.5, dst, scratch);
 }
 
-fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f32], scratch: &mut SampleScratch) {
+fn calc_descriptor(img: &GrayImage, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f32], scratch: &mut SampleScratch) {
     let d = DESCR_WIDTH as i64;
     let n = DESCR_HIST_BINS;
     let pt = [round_f32(ptf[0]) as i64, round_f32(ptf[1]) as i64];
@@ -681,7 +681,7 @@ fn calc_descriptor(img: &Plane, ptf: [f32; 2], ori: f32, scl: f32, dst: &mut [f3
     let exp_scale = -1.0f32 / (d as f32 * d as f32 * 0.5);
     let hist_width = DESCR_SCL_FCTR * scl;
     let mut radius = round_f32(hist_width * std::f32::consts::SQRT_2 * (d + 1) as f32 * 0.5) as i64;
-    let (rows, cols) = (img.h as i64, img.w as i64);
+    let (rows, cols) = (img.height as i64, img.width as i64);
     radius = radius.min(((cols * cols + rows * rows) as f64).sqrt() as i64);
     cos_t /= hist_width;
     sin_t /= hist_width;
@@ -752,7 +752,7 @@ struct DescriptorConsts {
     bins_per_rad: f32,
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// One row `i` of descriptor samples (a multiple of [`LANES`]): `rows = [row (from column
     /// c0 − 1), row − 1, row + 1 (from c0)]`; sample `k` is column `c0 + k`, offset `j = j0 + k`. Writes the (row, column,
     /// orientation) bin coordinates, the weighted magnitude and whether the sample falls inside the
@@ -777,7 +777,7 @@ crate::simd::multiversion! {
                 ok[l] = (rb > -1.0) & (rb < d) & (cb > -1.0) & (cb < d);
                 let dx = mid[l + 2] - mid[l];
                 let dy = up[l] - dn[l];
-                let wgt = crate::real::exp_f32((c_rot * c_rot + r_rot * r_rot) * k.exp_scale);
+                let wgt = crate::core::real::exp_f32((c_rot * c_rot + r_rot * r_rot) * k.exp_scale);
                 let o = fast_atan2_deg(dy, dx);
                 rbin[l] = rb;
                 cbin[l] = cb;
@@ -788,7 +788,7 @@ crate::simd::multiversion! {
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// Trilinear accumulation of one row of samples into the `(d+2)×(d+2)×(n+2)` histogram.
     fn descriptor_accumulate(samples: [&[f32]; 4], ok: &[bool], hist: &mut [f32]) {
         let [rbin, cbin, obin, mag] = samples;
@@ -843,7 +843,7 @@ crate::simd::multiversion! {
 pub fn describe_all(pyr: &Pyramid, kps: &[CvKeypoint]) -> Vec<f32> {
     const UNIT: usize = 64;
     let mut out = vec![0f32; kps.len() * DESCRIPTOR_DIM];
-    let p = crate::parallel::SharedMut(out.as_mut_ptr());
+    let p = crate::core::parallel::SharedMut(out.as_mut_ptr());
     for_each_unit(kps.len().div_ceil(UNIT), |u| {
         let end = ((u + 1) * UNIT).min(kps.len());
         let mut scratch = SampleScratch::default();

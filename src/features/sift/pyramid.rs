@@ -1,6 +1,6 @@
 //! Image planes and the filters of OpenCV's SIFT scale space, with OpenCV's exact semantics.
 //!
-//! A [`Plane`] is a row-major `(H, W)` f32 image; pixel `(x, y)` is column `x`, row `y`, with pixel
+//! Images are [`GrayImage`]s: row-major `(H, W)` f32, pixel `(x, y)` at column `x`, row `y`, pixel
 //! centres at integer coordinates.
 //!
 //! - Gaussian kernel (`cv::getGaussianKernel`, as `GaussianBlur(src, dst, Size(), σ, σ)` builds it
@@ -16,27 +16,9 @@
 //! `cvRound` is round-half-to-even. Blurs run in fixed row bands (64 rows), one work unit each, so
 //! results do not depend on the thread count.
 
-use crate::parallel::{for_each_unit, SharedMut};
-use crate::simd::{max, min};
-
-/// A row-major `(h, w)` f32 image.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Plane {
-    pub w: usize,
-    pub h: usize,
-    pub data: Vec<f32>,
-}
-
-impl Plane {
-    #[inline]
-    pub fn at(&self, x: usize, y: usize) -> f32 {
-        self.data[y * self.w + x]
-    }
-    #[inline]
-    pub fn row(&self, y: usize) -> &[f32] {
-        &self.data[y * self.w..(y + 1) * self.w]
-    }
-}
+pub use crate::core::image::GrayImage;
+use crate::core::parallel::{for_each_unit, SharedMut};
+use crate::core::simd::{max, min};
 
 /// OpenCV's `cvRound` for doubles (round half to even).
 #[inline]
@@ -122,25 +104,25 @@ impl BufferPool {
 }
 
 /// Separable Gaussian blur with OpenCV's kernel and `BORDER_REFLECT_101`.
-pub fn gaussian_blur(src: &Plane, sigma: f64) -> Plane {
+pub fn gaussian_blur(src: &GrayImage, sigma: f64) -> GrayImage {
     let mut pool = BufferPool::default();
     blur_impl(src, sigma, &mut pool, None)
 }
 
 /// [`gaussian_blur`] of `src`, together with the difference `blurred − src` (a DoG layer),
 /// computed band by band while the blurred rows are still in cache. Buffers come from `pool`.
-pub fn gaussian_blur_and_difference(src: &Plane, sigma: f64, pool: &mut BufferPool) -> (Plane, Plane) {
-    let mut diff = pool.take(src.w * src.h);
+pub fn gaussian_blur_and_difference(src: &GrayImage, sigma: f64, pool: &mut BufferPool) -> (GrayImage, GrayImage) {
+    let mut diff = pool.take(src.width * src.height);
     let blurred = blur_impl(src, sigma, pool, Some(&mut diff));
-    (blurred, Plane { w: src.w, h: src.h, data: diff })
+    (blurred, GrayImage { width: src.width, height: src.height, pixels: diff })
 }
 
-fn blur_impl(src: &Plane, sigma: f64, pool: &mut BufferPool, diff: Option<&mut Vec<f32>>) -> Plane {
+fn blur_impl(src: &GrayImage, sigma: f64, pool: &mut BufferPool, diff: Option<&mut Vec<f32>>) -> GrayImage {
     let k = gaussian_kernel(sigma);
     let r = k.len() / 2;
     // Taps from the centre outwards: side[0] = k_r, side[j] = k_{r+j}.
     let side = &k[r..];
-    let (w, h) = (src.w, src.h);
+    let (w, h) = (src.width, src.height);
     let mut tmp = pool.take(w * h);
     let bands = h.div_ceil(BAND);
     // Row pass.
@@ -189,13 +171,13 @@ fn blur_impl(src: &Plane, sigma: f64, pool: &mut BufferPool, diff: Option<&mut V
         }
     });
     pool.give(tmp);
-    Plane { w, h, data: dst }
+    GrayImage { width: w, height: h, pixels: dst }
 }
 
 // `out[x] = side[0]·c[x] + Σ_{j=1..r} side[j]·(p_j[x] + m_j[x])`, accumulated in that order for
 // every `x`, where `rows[0].0 = c` and `rows[j] = (p_j, m_j)` are rows of `out.len()` samples. The
 // order of operations per output is fixed, so no vector width changes the result.
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     fn symmetric_fir(out: &mut [f32], side: &[f32], rows: &[(&[f32], &[f32])]) {
         // Blocks of LANES outputs stay in registers across all taps.
         const LANES: usize = 32;
@@ -230,8 +212,8 @@ crate::simd::multiversion! {
 }
 
 /// `cv::resize(src, 2W×2H, INTER_LINEAR)` for a float image.
-pub fn upsample2_linear(src: &Plane) -> Plane {
-    let (w, h) = (src.w, src.h);
+pub fn upsample2_linear(src: &GrayImage) -> GrayImage {
+    let (w, h) = (src.width, src.height);
     let (dw, dh) = (2 * w, 2 * h);
     // Per destination index: (source index, weight of the next source sample).
     let taps = |d: usize, len: usize| -> (usize, f32) {
@@ -280,31 +262,31 @@ pub fn upsample2_linear(src: &Plane) -> Plane {
             }
         }
     });
-    Plane { w: dw, h: dh, data: dst }
+    GrayImage { width: dw, height: dh, pixels: dst }
 }
 
 /// `cv::resize(src, Size(W/2, H/2), INTER_NEAREST)`; `W, H ≥ 2`.
-pub fn downsample_nearest_half(src: &Plane) -> Plane {
-    let (dw, dh) = (src.w / 2, src.h / 2);
-    let fx = src.w as f64 / dw as f64;
-    let fy = src.h as f64 / dh as f64;
-    let xs: Vec<usize> = (0..dw).map(|x| ((x as f64 * fx).floor() as usize).min(src.w - 1)).collect();
+pub fn downsample_nearest_half(src: &GrayImage) -> GrayImage {
+    let (dw, dh) = (src.width / 2, src.height / 2);
+    let fx = src.width as f64 / dw as f64;
+    let fy = src.height as f64 / dh as f64;
+    let xs: Vec<usize> = (0..dw).map(|x| ((x as f64 * fx).floor() as usize).min(src.width - 1)).collect();
     let mut data = Vec::with_capacity(dw * dh);
     for y in 0..dh {
-        let sy = ((y as f64 * fy).floor() as usize).min(src.h - 1);
+        let sy = ((y as f64 * fy).floor() as usize).min(src.height - 1);
         let row = src.row(sy);
         data.extend(xs.iter().map(|&x| row[x]));
     }
-    Plane { w: dw, h: dh, data }
+    GrayImage { width: dw, height: dh, pixels: data }
 }
 
 /// `hi[x]` / `lo[x]`: max / min of `plane` over rows `r − 1..=r + 1`, columns `x − 1..=x + 1`, for
 /// `x in 1..w − 1` (`1 ≤ r < h − 1`); `col` is scratch of `2w` values.
-pub(crate) fn block_extremes(plane: &Plane, r: usize, col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
+pub(crate) fn block_extremes(plane: &GrayImage, r: usize, col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
     block_extremes_rows([plane.row(r - 1), plane.row(r), plane.row(r + 1)], col, hi, lo);
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     pub(crate) fn block_extremes_rows(rows: [&[f32]; 3], col: &mut [f32], hi: &mut [f32], lo: &mut [f32]) {
         let [a, b, c] = rows;
         let w = a.len();
@@ -320,7 +302,7 @@ crate::simd::multiversion! {
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// `pass[x]`: `v[x]` is the max or the min of its 3×3×3 block (`hi`, `lo`: the 3×3 block extremes
     /// of the layers below, at and above), for `x in from..to`. A voxel `≥` (`≤`) all 26 neighbours
     /// passes, so this screens the exact extremum tests without changing their result.

@@ -2,16 +2,14 @@
 //! checkpoints — Lightning `.ckpt` and plain `.pth` state dicts — through a safe pickle reader.
 
 pub mod random;
-pub mod tensor;
-pub mod torch;
 
 use std::collections::HashMap;
 
-pub use tensor::{StateDict, Tensor};
-
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
+use crate::core::tensor::StateDict;
+use crate::io::safetensors::{looks_like_safetensors, read_safetensors, write_safetensors, OwnedTensor};
+use crate::io::torch;
 use crate::nn::config::{MatcherConfig, CONFIG_METADATA_KEY};
-use crate::safetensors_io::{looks_like_safetensors, read_safetensors, write_safetensors, OwnedTensor};
 
 /// A state dict and, for converted safetensors files, the config stored with it.
 #[derive(Debug, Clone)]

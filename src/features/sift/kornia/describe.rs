@@ -92,7 +92,7 @@ impl Describer {
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// Step 3 for all angle bins at once: `cells[cy·4 + cx][a] = Σ_{ky, kx} k(ky, kx)·votes[y, x][a]`
     /// with `y = 10cy + ky − 3`, `x = 10cx + kx − 3` inside the patch, summed in (ky, kx) order.
     fn pool_cells(votes: &[[f32; ANG]], pk: &[f32], cells: &mut [[f32; ANG]; CELLS * CELLS]) {

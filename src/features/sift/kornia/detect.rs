@@ -36,9 +36,9 @@
 //! survive) and the window lies inside the image. The survivors are ordered by decreasing response
 //! and cut to `max_keypoints`.
 
-use crate::features::sift::kornia::pyramid::{Octave, Plane};
+use crate::core::parallel::for_each_unit;
+use crate::features::sift::kornia::pyramid::{GrayImage, Octave};
 use crate::features::sift::pyramid::{block_extremes, screen_row};
-use crate::parallel::for_each_unit;
 
 /// A refined scale-space candidate in octave coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,9 +64,9 @@ const MAX_SHIFT: f32 = 0.6;
 const N_ITERS: usize = 10;
 
 /// Strict 3×3×3 maxima (`1`) and minima (`2`) of the volume, as a `(D, H, W)` byte mask.
-pub fn nms3d_minmax(vol: &[Plane]) -> Vec<u8> {
+pub fn nms3d_minmax(vol: &[GrayImage]) -> Vec<u8> {
     let d = vol.len();
-    let (w, h) = (vol[0].w, vol[0].h);
+    let (w, h) = (vol[0].width, vol[0].height);
     let mut mask = vec![0u8; d * h * w];
     if d < 3 || h < 3 || w < 3 {
         return mask;
@@ -74,7 +74,7 @@ pub fn nms3d_minmax(vol: &[Plane]) -> Vec<u8> {
     // Work units: bands of 16 interior rows, all levels; each writes its own rows of the mask.
     const ROWS: usize = 16;
     let bands = (h - 2).div_ceil(ROWS);
-    let mp = crate::parallel::SharedMut(mask.as_mut_ptr());
+    let mp = crate::core::parallel::SharedMut(mask.as_mut_ptr());
     for_each_unit(bands, |b| {
         let (mut hi, mut lo) = (vec![vec![0f32; w]; d], vec![vec![0f32; w]; d]);
         let (mut col, mut pass) = (vec![0f32; 2 * w], vec![false; w]);
@@ -126,7 +126,7 @@ pub fn nms3d_minmax(vol: &[Plane]) -> Vec<u8> {
 
 /// Gradient and Hessian solve at an interior voxel of `sign·R` (kornia's `_solve_cramer_sym3x3`
 /// on the CPU): `(δx, δy, δs, g·δ)` when solved.
-fn solve_at(vol: &[Plane], sign: f32, s: usize, y: usize, x: usize) -> Option<(f32, f32, f32, f32)> {
+fn solve_at(vol: &[GrayImage], sign: f32, s: usize, y: usize, x: usize) -> Option<(f32, f32, f32, f32)> {
     let p = |ds: isize, dy: isize, dx: isize| -> f32 {
         let plane = &vol[(s as isize + ds) as usize];
         sign * plane.at((x as isize + dx) as usize, (y as isize + dy) as usize)
@@ -191,9 +191,9 @@ pub fn solve_cramer(
 
 /// The refined `(s, x, y)` coordinates and value of the extremum at `(s, y, x)` of `sign·R`, whose
 /// mask bit is `bit` (see the module docs).
-fn refine(vol: &[Plane], mask: &[u8], bit: u8, sign: f32, s0: usize, y0: usize, x0: usize) -> ([f32; 3], f32) {
+fn refine(vol: &[GrayImage], mask: &[u8], bit: u8, sign: f32, s0: usize, y0: usize, x0: usize) -> ([f32; 3], f32) {
     let d = vol.len();
-    let (w, h) = (vol[0].w, vol[0].h);
+    let (w, h) = (vol[0].width, vol[0].height);
     // A solve is available where kornia precomputed it: interior voxels within L∞ 1 of an extremum.
     let available = |s: usize, y: usize, x: usize| -> bool {
         for ss in s - 1..=s + 1 {
@@ -280,14 +280,14 @@ pub fn level_to_sigma(s: f32) -> f32 {
 /// The kept candidates of one octave's DoG volume, in kornia's voxel order.
 pub fn octave_candidates(oct: &Octave, octave: usize) -> Vec<Candidate> {
     let vol = &oct.dog;
-    let (w, h) = (vol[0].w, vol[0].h);
+    let (w, h) = (vol[0].width, vol[0].height);
     let mask = nms3d_minmax(vol);
     let extrema: Vec<usize> = mask.iter().enumerate().filter(|(_, &m)| m != 0).map(|(i, _)| i).collect();
     // Fixed chunks of extrema per work unit; results in extremum order.
     const CHUNK: usize = 256;
     let units = extrema.len().div_ceil(CHUNK);
     let mut out: Vec<Option<Candidate>> = vec![None; extrema.len()];
-    let op = crate::parallel::SharedMut(out.as_mut_ptr());
+    let op = crate::core::parallel::SharedMut(out.as_mut_ptr());
     #[allow(clippy::needless_range_loop)]
     for_each_unit(units, |u| {
         for i in u * CHUNK..((u + 1) * CHUNK).min(extrema.len()) {

@@ -52,14 +52,14 @@ pub mod patches;
 pub mod pyramid;
 pub mod sort;
 
-use crate::parallel::{for_each_unit, SharedMut};
+use crate::core::parallel::{for_each_unit, SharedMut};
 use detect::{candidate_laf, octave_candidates, rank, Detection};
-use pyramid::{Plane, ScaleSpace};
+use pyramid::{GrayImage, ScaleSpace};
 
 /// kornia's detection (`ScaleSpaceDetector.detect`, before orientation): up to `num_features`
 /// detections by decreasing response (0 = all), and the number of output slots kornia fills
 /// (`num_features`, or the detection count when 0).
-pub fn detect(img: &Plane, num_features: usize) -> (Vec<Detection>, usize) {
+pub fn detect(img: &GrayImage, num_features: usize) -> (Vec<Detection>, usize) {
     let mut ss = ScaleSpace::new(img, false);
     let mut all = Vec::new();
     let mut to_image = Vec::new();
@@ -85,7 +85,7 @@ pub fn detect(img: &Plane, num_features: usize) -> (Vec<Detection>, usize) {
 }
 
 /// Oriented LAFs and descriptors of `lafs` (upright detector LAFs) on `img`.
-pub fn orient_and_describe(img: &Plane, lafs: &[[[f32; 3]; 2]], rootsift: bool) -> (Vec<[[f32; 3]; 2]>, Vec<f32>) {
+pub fn orient_and_describe(img: &GrayImage, lafs: &[[[f32; 3]; 2]], rootsift: bool) -> (Vec<[[f32; 3]; 2]>, Vec<f32>) {
     let pyr = patches::PatchPyramid::new(img, orient::PATCH.min(describe::PATCH));
     let s19 = patches::PatchSampler::new(&pyr, orient::PATCH);
     let s41 = patches::PatchSampler::new(&pyr, describe::PATCH);

@@ -20,7 +20,8 @@
 //!   level kornia samples the image directly (`ix = (g·k + t + 1)·(W/2) − ½`, clipped), which is
 //!   the same map.
 
-use crate::features::sift::kornia::pyramid::{pyrdown, Plane};
+use crate::core::image::GrayImage;
+use crate::features::sift::kornia::pyramid::pyrdown;
 
 /// The `pyrdown` levels `extract_patches_from_pyramid` builds for `ps` (level 0 = `img`).
 pub fn level_count(w: usize, h: usize, ps: usize) -> usize {
@@ -44,13 +45,13 @@ pub fn level_count(w: usize, h: usize, ps: usize) -> usize {
 
 /// The image pyramid for patch sampling: `levels[0]` is the image.
 pub struct PatchPyramid {
-    pub levels: Vec<Plane>,
+    pub levels: Vec<GrayImage>,
 }
 
 impl PatchPyramid {
     /// Enough levels for every patch size ≥ `min_ps`.
-    pub fn new(img: &Plane, min_ps: usize) -> PatchPyramid {
-        let n = level_count(img.w, img.h, min_ps);
+    pub fn new(img: &GrayImage, min_ps: usize) -> PatchPyramid {
+        let n = level_count(img.width, img.height, min_ps);
         let mut levels = vec![img.clone()];
         for _ in 1..n {
             let next = pyrdown(levels.last().unwrap());
@@ -76,7 +77,7 @@ pub struct PatchSampler<'a> {
 
 impl<'a> PatchSampler<'a> {
     pub fn new(pyr: &'a PatchPyramid, ps: usize) -> PatchSampler<'a> {
-        let (w, h) = (pyr.levels[0].w, pyr.levels[0].h);
+        let (w, h) = (pyr.levels[0].width, pyr.levels[0].height);
         let n_levels = level_count(w, h, ps).min(pyr.levels.len());
         // F.affine_grid's base coordinates: linspace(-1, 1, PS)·(PS − 1)/PS in f32 (torch's
         // linspace fills the first half from the start and the second half from the end).
@@ -90,11 +91,11 @@ impl<'a> PatchSampler<'a> {
             })
             .collect();
         let atlas_h = h + 2;
-        let atlas_w: usize = pyr.levels[..n_levels].iter().map(|l| l.w + 2).sum();
+        let atlas_w: usize = pyr.levels[..n_levels].iter().map(|l| l.width + 2).sum();
         let mut consts = Vec::with_capacity(n_levels);
         let mut xoff = 0usize;
         for l in &pyr.levels[..n_levels] {
-            let (wl, hl) = (l.w as f64, l.h as f64);
+            let (wl, hl) = (l.width as f64, l.height as f64);
             let c = [
                 (-1.0 + 1.0 / wl) as f32,
                 (-1.0 + 1.0 / hl) as f32,
@@ -106,7 +107,7 @@ impl<'a> PatchSampler<'a> {
                 ((hl + 2.0) / atlas_h as f64 - 1.0) as f32,
             ];
             consts.push((c, xoff));
-            xoff += l.w + 2;
+            xoff += l.width + 2;
         }
         PatchSampler { pyr, ps, n_levels, base, w, h, atlas_w, atlas_h, consts }
     }
@@ -158,7 +159,7 @@ impl<'a> PatchSampler<'a> {
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     /// The sampling loop of [`PatchSampler::extract`] (`n`: the normalised LAF, `k`, `t`: the grid's
     /// scale and offset), compiled for the CPU's widest vector unit (`floor` is one instruction).
     fn fill_patch(sp: &PatchSampler<'_>, n: &[[f32; 3]; 2], k: [f32; 2], t: [f32; 2], level: usize, out: &mut [f32]) {
@@ -175,7 +176,7 @@ crate::simd::multiversion! {
                 let gx = gx * k[0] + t[0];
                 let gy = gy * k[1] + t[1];
                 out[i * ps + j] = if direct {
-                    sample(plane, gx, gy, plane.w, plane.h, 0, 0)
+                    sample(plane, gx, gy, plane.width, plane.height, 0, 0)
                 } else {
                     let gx = gx.max(c[0]).min(c[2]) * c[4] + c[6];
                     let gy = gy.max(c[1]).min(c[3]) * c[5] + c[7];
@@ -189,7 +190,7 @@ crate::simd::multiversion! {
 /// `grid_sample(bilinear, border, align_corners=False)` at normalised `(gx, gy)` of a canvas of
 /// `cw × ch` pixels in which `plane` sits at `(ox, oy)` and is replicated beyond its border.
 #[inline(always)]
-fn sample(plane: &Plane, gx: f32, gy: f32, cw: usize, ch: usize, ox: usize, oy: usize) -> f32 {
+fn sample(plane: &GrayImage, gx: f32, gy: f32, cw: usize, ch: usize, ox: usize, oy: usize) -> f32 {
     let ix = ((gx + 1.0) * (cw as f32 / 2.0) - 0.5).max(0.0).min((cw - 1) as f32);
     let iy = ((gy + 1.0) * (ch as f32 / 2.0) - 0.5).max(0.0).min((ch - 1) as f32);
     let (x0, y0) = (ix.floor(), iy.floor());
@@ -198,13 +199,13 @@ fn sample(plane: &Plane, gx: f32, gy: f32, cw: usize, ch: usize, ox: usize, oy: 
     let (nw, ne, sw, se) = (sy * ex, sy * wx, wy * ex, wy * wx);
     let (x0, y0) = (x0 as usize, y0 as usize);
     // Canvas pixel → plane pixel (the replicated guard and rounding overshoot read the border).
-    let px = |x: usize| (x as isize - ox as isize).clamp(0, plane.w as isize - 1) as usize;
-    let py = |y: usize| (y as isize - oy as isize).clamp(0, plane.h as isize - 1) as usize;
+    let px = |x: usize| (x as isize - ox as isize).clamp(0, plane.width as isize - 1) as usize;
+    let py = |y: usize| (y as isize - oy as isize).clamp(0, plane.height as isize - 1) as usize;
     // Neighbours beyond the canvas have zero weight (grid_sample masks them).
     let x1 = (x0 + 1).min(cw - 1);
     let y1 = (y0 + 1).min(ch - 1);
     let (c0, c1, r0, r1) = (px(x0), px(x1), py(y0), py(y1));
-    let v = |x: usize, y: usize| plane.data[y * plane.w + x];
+    let v = |x: usize, y: usize| plane.pixels[y * plane.width + x];
     let ne_v = if x0 + 1 < cw { v(c1, r0) } else { 0.0 };
     let sw_v = if y0 + 1 < ch { v(c0, r1) } else { 0.0 };
     let se_v = if x0 + 1 < cw && y0 + 1 < ch { v(c1, r1) } else { 0.0 };

@@ -1,6 +1,6 @@
 //! kornia's image filters and its SIFT scale space (`ScalePyramid(3, 1.6, 32, double_image=True)`).
 //!
-//! Planes are row-major `(H, W)` f32 ([`Plane`]); pixel `(x, y)` is column `x`, row `y`, pixel
+//! Planes are row-major `(H, W)` f32 ([`GrayImage`]); pixel `(x, y)` is column `x`, row `y`, pixel
 //! centres at integer coordinates. All arithmetic is f32 in the order kornia/PyTorch evaluate it on
 //! the CPU, fused multiply-adds included (checked bit for bit against torch 2.15 on x86-64; the
 //! 5×5 `pyrdown` blur is accumulated tap by tap, which may differ from oneDNN's order by rounding).
@@ -43,8 +43,8 @@
 //! Blurs run in fixed row bands (64 rows), one work unit each, so results do not depend on the
 //! thread count.
 
-pub use crate::features::sift::pyramid::{reflect101, Plane};
-use crate::parallel::{for_each_unit, SharedMut};
+use crate::core::parallel::{for_each_unit, SharedMut};
+pub use crate::features::sift::pyramid::{reflect101, GrayImage};
 
 /// Levels per octave over which the blur doubles (`n_levels`).
 pub const N_LEVELS: usize = 3;
@@ -176,8 +176,8 @@ unsafe fn bilinear_row_x86(
 const BAND: usize = 64;
 
 /// Separable blur with reflect border: horizontal kernel `kx`, then vertical `ky` (odd lengths).
-pub fn blur_separable(src: &Plane, kx: &[f32], ky: &[f32]) -> Plane {
-    let (w, h) = (src.w, src.h);
+pub fn blur_separable(src: &GrayImage, kx: &[f32], ky: &[f32]) -> GrayImage {
+    let (w, h) = (src.width, src.height);
     let bands = h.div_ceil(BAND);
     // Horizontal pass.
     let rx = kx.len() / 2;
@@ -223,7 +223,7 @@ pub fn blur_separable(src: &Plane, kx: &[f32], ky: &[f32]) -> Plane {
             }
         }
     });
-    Plane { w, h, data: dst }
+    GrayImage { width: w, height: h, pixels: dst }
 }
 
 /// Per destination index along one axis: `(i₀, i₁, 1 − λ, λ)` of PyTorch's linear interpolation.
@@ -258,9 +258,9 @@ fn linear_taps(input: usize, output: usize, align_corners: bool) -> Vec<(usize, 
 }
 
 /// `F.interpolate(src, size=(oh, ow), mode="bilinear", align_corners)` (see the module docs).
-pub fn resize_bilinear(src: &Plane, ow: usize, oh: usize, align_corners: bool) -> Plane {
-    let xt = linear_taps(src.w, ow, align_corners);
-    let yt = linear_taps(src.h, oh, align_corners);
+pub fn resize_bilinear(src: &GrayImage, ow: usize, oh: usize, align_corners: bool) -> GrayImage {
+    let xt = linear_taps(src.width, ow, align_corners);
+    let yt = linear_taps(src.height, oh, align_corners);
     let mut data = vec![0f32; ow * oh];
     let bands = oh.div_ceil(BAND);
     let dp = SharedMut(data.as_mut_ptr());
@@ -272,14 +272,14 @@ pub fn resize_bilinear(src: &Plane, ow: usize, oh: usize, align_corners: bool) -
             bilinear_row(out, r0, r1, &xt, wy0, wy1);
         }
     });
-    Plane { w: ow, h: oh, data }
+    GrayImage { width: ow, height: oh, pixels: data }
 }
 
 /// kornia's `pyrdown` (5×5 binomial blur, reflect border, bilinear halving with
 /// `align_corners=False`).
-pub fn pyrdown(src: &Plane) -> Plane {
+pub fn pyrdown(src: &GrayImage) -> GrayImage {
     const K: [f32; 5] = [1.0, 4.0, 6.0, 4.0, 1.0];
-    let (w, h) = (src.w, src.h);
+    let (w, h) = (src.width, src.height);
     let xidx: Vec<[usize; 5]> =
         (0..w).map(|x| std::array::from_fn(|t| reflect101(x as isize + t as isize - 2, w))).collect();
     let mut blurred = vec![0f32; w * h];
@@ -302,14 +302,14 @@ pub fn pyrdown(src: &Plane) -> Plane {
             }
         }
     });
-    let blurred = Plane { w, h, data: blurred };
+    let blurred = GrayImage { width: w, height: h, pixels: blurred };
     resize_bilinear(&blurred, w / 2, h / 2, false)
 }
 
 /// Blur of one scale-space step: kornia's `_blur_fast` with the precomputed kernel when it fits
 /// the plane, else `gaussian_blur2d` with the clamped size.
-fn blur_level(src: &Plane, kernel: &[f32], sigma: f64) -> Plane {
-    let min_dim = src.w.min(src.h);
+fn blur_level(src: &GrayImage, kernel: &[f32], sigma: f64) -> GrayImage {
+    let min_dim = src.width.min(src.height);
     if kernel.len() <= min_dim {
         blur_separable(src, kernel, kernel)
     } else {
@@ -338,8 +338,8 @@ pub fn scale_space_kernels() -> Vec<(f64, Vec<f32>)> {
 /// One octave: its Gaussian levels (empty unless kept) and DoG levels.
 #[derive(Debug, Clone)]
 pub struct Octave {
-    pub levels: Vec<Plane>,
-    pub dog: Vec<Plane>,
+    pub levels: Vec<GrayImage>,
+    pub dog: Vec<GrayImage>,
     /// `((W − 1)/(W_o − 1), (H − 1)/(H_o − 1))`: octave pixels to input pixels (f64, as kornia).
     pub to_image: (f64, f64),
 }
@@ -348,7 +348,7 @@ pub struct Octave {
 /// planes are alive at once).
 pub struct ScaleSpace {
     kernels: Vec<(f64, Vec<f32>)>,
-    next_first: Option<Plane>,
+    next_first: Option<GrayImage>,
     input_w: usize,
     input_h: usize,
     keep_levels: bool,
@@ -356,19 +356,19 @@ pub struct ScaleSpace {
 
 impl ScaleSpace {
     /// Starts the scale space of `img` (values as given, kornia expects [0, 1]).
-    pub fn new(img: &Plane, keep_levels: bool) -> ScaleSpace {
+    pub fn new(img: &GrayImage, keep_levels: bool) -> ScaleSpace {
         let kernels = scale_space_kernels();
-        let doubled = resize_bilinear(img, img.w * 2, img.h * 2, true);
+        let doubled = resize_bilinear(img, img.width * 2, img.height * 2, true);
         let first = blur_level(&doubled, &kernels[0].1, kernels[0].0);
-        ScaleSpace { kernels, next_first: Some(first), input_w: img.w, input_h: img.h, keep_levels }
+        ScaleSpace { kernels, next_first: Some(first), input_w: img.width, input_h: img.height, keep_levels }
     }
 
     /// The next octave, or `None` after the last.
     pub fn next_octave(&mut self) -> Option<Octave> {
         let first = self.next_first.take()?;
         let to_image = (
-            (self.input_w as f64 - 1.0) / ((first.w as f64 - 1.0).max(1.0)),
-            (self.input_h as f64 - 1.0) / ((first.h as f64 - 1.0).max(1.0)),
+            (self.input_w as f64 - 1.0) / ((first.width as f64 - 1.0).max(1.0)),
+            (self.input_h as f64 - 1.0) / ((first.height as f64 - 1.0).max(1.0)),
         );
         let mut dog = Vec::with_capacity(OCTAVE_LEVELS - 1);
         let mut levels = Vec::new();
@@ -377,7 +377,11 @@ impl ScaleSpace {
         for l in 1..OCTAVE_LEVELS {
             let (sigma, k) = &self.kernels[l];
             let cur = blur_level(&prev, k, *sigma);
-            dog.push(Plane { w: cur.w, h: cur.h, data: cur.data.iter().zip(&prev.data).map(|(a, b)| a - b).collect() });
+            dog.push(GrayImage {
+                width: cur.width,
+                height: cur.height,
+                pixels: cur.pixels.iter().zip(&prev.pixels).map(|(a, b)| a - b).collect(),
+            });
             if l == N_LEVELS {
                 seed = Some(cur.clone());
             }
@@ -391,7 +395,7 @@ impl ScaleSpace {
             levels.push(prev);
         }
         let seed = seed.expect("level n_levels exists");
-        let (h2, w2) = (seed.h / 2, seed.w / 2);
+        let (h2, w2) = (seed.height / 2, seed.width / 2);
         if h2.min(w2) > MIN_SIZE {
             self.next_first = Some(resize_bilinear(&seed, w2, h2, true));
         }

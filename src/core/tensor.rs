@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// A dense row-major tensor. Values are widened to f64, which is exact for the f16, bf16, f32 and
 /// f64 storages that checkpoints use, so that an f64 matcher sees the stored values unchanged.

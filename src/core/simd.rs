@@ -83,12 +83,12 @@ macro_rules! multiversion {
                 body($($arg),*)
             }
             #[cfg(target_arch = "x86_64")]
-            match $crate::simd::level() {
+            match $crate::core::simd::level() {
                 // SAFETY: level() reports AVX-512F only when the CPU has it.
-                $crate::simd::Level::Avx512 => return unsafe { with_avx512($($arg),*) },
+                $crate::core::simd::Level::Avx512 => return unsafe { with_avx512($($arg),*) },
                 // SAFETY: likewise for AVX2.
-                $crate::simd::Level::Avx2 => return unsafe { with_avx2($($arg),*) },
-                $crate::simd::Level::Baseline => {}
+                $crate::core::simd::Level::Avx2 => return unsafe { with_avx2($($arg),*) },
+                $crate::core::simd::Level::Baseline => {}
             }
             body($($arg),*)
         }

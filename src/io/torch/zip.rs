@@ -13,7 +13,7 @@
 
 use std::collections::HashMap;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 const EOCD_SIG: u32 = 0x0605_4b50;
 const ZIP64_LOCATOR_SIG: u32 = 0x0706_4b50;

@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::error::{Error, Result};
-use crate::nn::weights::Tensor;
+use crate::core::error::{Error, Result};
+use crate::core::tensor::Tensor;
 
 /// The tensors of a safetensors file (widened to f64) and its `__metadata__` strings.
 pub struct SafetensorsContents {

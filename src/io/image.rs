@@ -28,8 +28,8 @@ use std::io::Cursor;
 
 use image::{DynamicImage, ImageReader};
 
-use crate::error::{Error, Result};
-use crate::features::sift::GrayImage;
+use crate::core::error::{Error, Result};
+use crate::core::image::GrayImage;
 
 /// Default pixel limit: 25 megapixels. `sift-opencv` holds OpenCV's whole pyramid (11 f32 planes
 /// of the doubled image per octave, ×4/3 over octaves), about 235 bytes per input pixel, so this

@@ -309,13 +309,13 @@ fn axpy_plain<T: Real>(y: &mut [T], alpha: T, x: &[T]) {
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     fn dot_f32(a: &[f32], b: &[f32], out: &mut f32) {
         *out = dot_lanes(a, b);
     }
 }
 
-crate::simd::multiversion! {
+crate::core::simd::multiversion! {
     fn axpy_f32(y: &mut [f32], alpha: f32, x: &[f32]) {
         axpy_plain(y, alpha, x);
     }

@@ -27,7 +27,7 @@
 
 use std::collections::HashMap;
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// Index of an object in [`Pickle`]'s arena.
 pub type ObjId = usize;

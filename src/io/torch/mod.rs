@@ -37,8 +37,8 @@ mod zip;
 
 use std::collections::HashMap;
 
-use crate::error::{Error, Result};
-use crate::nn::weights::{StateDict, Tensor};
+use crate::core::error::{Error, Result};
+use crate::core::tensor::{StateDict, Tensor};
 
 use pickle::{DType, ObjId, Object, Pickle, TensorMeta};
 

@@ -1,0 +1,10 @@
+//! Reading and writing bytes: safetensors files, PyTorch checkpoints (zip archives with a pickle
+//! inside, read by a restricted unpickler that never executes code), and images.
+//!
+//! Everything here works on byte slices already in memory, so the layer needs no file system and
+//! builds for `wasm32-unknown-unknown`; callers read the files.
+
+#[cfg(feature = "images")]
+pub mod image;
+pub mod safetensors;
+pub mod torch;
