@@ -24,5 +24,8 @@ pub mod features;
 pub mod geometry;
 pub mod io;
 pub mod nn;
+pub mod pipeline;
 
 pub use self::core::{Error, GrayImage, Real, Result};
+pub use geometry::magsac::ModelKind;
+pub use pipeline::{ExtractSettings, Extractor, Flavour, GeometrySettings, ImageFeatures, Matcher, PairResult};

@@ -18,11 +18,6 @@
 //! (checked from the header, before decoding) are errors naming `source`. JPEG decoders pad a
 //! truncated entropy-coded stream silently, so a JPEG is first checked to hold an end-of-image
 //! marker after its first frame's scan data ([`check_jpeg_complete`]).
-//!
-//! [`resize_bilinear`] resizes with OpenCV's `INTER_LINEAR` sample positions (destination pixel `d`
-//! samples the source at `(d + 0.5)·(W_src/W_dst) − 0.5`, clamped at the borders, two taps per
-//! axis, no antialiasing) in f32 and rounds to grey levels (half to even). cv2.resize on 8-bit
-//! images uses 11-bit fixed-point weights, so values can differ from it by one grey level.
 
 use std::io::Cursor;
 
@@ -30,11 +25,6 @@ use image::{DynamicImage, ImageReader};
 
 use crate::core::error::{Error, Result};
 use crate::core::image::GrayImage;
-
-/// Default pixel limit: 25 megapixels. `sift-opencv` holds OpenCV's whole pyramid (11 f32 planes
-/// of the doubled image per octave, ×4/3 over octaves), about 235 bytes per input pixel, so this
-/// default bounds its memory to about 6 GB.
-pub const DEFAULT_MAX_PIXELS: u64 = 25_000_000;
 
 fn err(source: &str, message: impl Into<String>) -> Error {
     Error::Io { path: source.into(), message: message.into() }
@@ -154,37 +144,4 @@ pub fn check_jpeg_complete(bytes: &[u8], source: &str) -> Result<()> {
     } else {
         Err(truncated())
     }
-}
-
-/// Resizes grey levels to `width × height` (see the module docs); sizes ≥ 1.
-pub fn resize_bilinear(src: &GrayImage, width: usize, height: usize) -> Result<GrayImage> {
-    src.validate("image to resize")?;
-    if width == 0 || height == 0 {
-        return Err(Error::invalid("resize target", format!("{width}×{height}, expected at least 1×1")));
-    }
-    let taps = |d: usize, dlen: usize, slen: usize| -> (usize, usize, f32) {
-        let f = (d as f64 + 0.5) * (slen as f64 / dlen as f64) - 0.5;
-        let s = f.floor();
-        let a = (f - s) as f32;
-        let s = s as i64;
-        if s < 0 {
-            (0, 0, 0.0)
-        } else if s as usize >= slen - 1 {
-            (slen - 1, slen - 1, 0.0)
-        } else {
-            (s as usize, s as usize + 1, a)
-        }
-    };
-    let xt: Vec<_> = (0..width).map(|d| taps(d, width, src.width)).collect();
-    let mut out = Vec::with_capacity(width * height);
-    for dy in 0..height {
-        let (y0, y1, b) = taps(dy, height, src.height);
-        let (r0, r1) = (&src.pixels[y0 * src.width..], &src.pixels[y1 * src.width..]);
-        for &(x0, x1, a) in &xt {
-            let top = r0[x0] * (1.0 - a) + r0[x1] * a;
-            let bot = r1[x0] * (1.0 - a) + r1[x1] * a;
-            out.push((top * (1.0 - b) + bot * b).round_ties_even().clamp(0.0, 255.0));
-        }
-    }
-    Ok(GrayImage { width, height, pixels: out })
 }

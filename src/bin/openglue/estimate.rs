@@ -25,7 +25,7 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
+use clap::Args;
 use openglue::geometry::linalg::Mat3;
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
 use openglue::geometry::solvers::Point;
@@ -33,20 +33,15 @@ use openglue::Error;
 use serde::Serialize;
 
 use crate::common::{check_outputs, read, write_atomic};
-use crate::pipeline::parse_k;
+use openglue::pipeline::{geometry_name, parse_intrinsics};
 
-#[derive(Clone, Copy, ValueEnum)]
-pub enum ModelArg {
-    Essential,
-    Fundamental,
-    Homography,
-}
+use crate::args::model_kind_parser;
 
 #[derive(Args)]
 pub struct EstimateArgs {
     /// Model to estimate.
-    #[arg(value_enum)]
-    model: ModelArg,
+    #[arg(value_parser = model_kind_parser())]
+    model: ModelKind,
     /// Correspondences, CSV lines `x0,y0,x1,y1` in pixels.
     #[arg(long, required_unless_present = "batch", conflicts_with = "batch")]
     input: Option<PathBuf>,
@@ -215,11 +210,7 @@ fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Resul
 }
 
 pub fn run(a: EstimateArgs) -> Result<(), Error> {
-    let (kind, name) = match a.model {
-        ModelArg::Essential => (ModelKind::Essential, "essential"),
-        ModelArg::Fundamental => (ModelKind::Fundamental, "fundamental"),
-        ModelArg::Homography => (ModelKind::Homography, "homography"),
-    };
+    let (kind, name) = (a.model, geometry_name(Some(a.model)));
     if let Some(b) = &a.batch {
         return run_batch(&a, b, kind);
     }
@@ -228,7 +219,9 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
     };
     check_outputs(&[input], &[&a.output])?;
     let ks = match (kind, &a.k0, &a.k1) {
-        (ModelKind::Essential, Some(k0), Some(k1)) => Some((parse_k(k0, "--k0")?, parse_k(k1, "--k1")?)),
+        (ModelKind::Essential, Some(k0), Some(k1)) => {
+            Some((parse_intrinsics(k0, "--k0")?, parse_intrinsics(k1, "--k1")?))
+        }
         (ModelKind::Essential, _, _) => {
             return Err(Error::invalid("arguments", "essential estimation needs both --k0 and --k1 (fx,fy,cx,cy)"));
         }

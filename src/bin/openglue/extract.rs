@@ -7,7 +7,7 @@
 //!
 //! The image (PNG, JPEG, PNM/PGM, TIFF; grey, RGB or RGBA, 8 or 16 bits) is converted to OpenCV's
 //! 8-bit grey (`Y = 0.299 R + 0.587 G + 0.114 B` in OpenCV 5's 15-bit fixed point, 16-bit samples by
-//! their high byte; see `openglue::image_io`), optionally resized (`--resize`, bilinear with
+//! their high byte; see `openglue::io::image`), optionally resized (`--resize`, bilinear with
 //! OpenCV's INTER_LINEAR sample positions), and described with the chosen flavour. The features
 //! file (keypoints, lafs, responses, descriptors, image_size = the size features were computed
 //! at) is written atomically; its metadata holds the flavour and parameters as JSON under
@@ -17,18 +17,19 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use clap::Args;
-use openglue::io::image::DEFAULT_MAX_PIXELS;
+use openglue::core::image::DEFAULT_MAX_PIXELS;
+use openglue::pipeline::{ExtractSettings, Extractor, Flavour};
 use openglue::Error;
 
+use crate::args::{flavour_parser, parse_size};
 use crate::common::{check_outputs, read, write_atomic};
-use crate::pipeline::{self, parse_size, ExtractSettings, Flavour};
 
 #[derive(Args)]
 pub struct ExtractArgs {
     /// The image (PNG, JPEG, PNM/PGM or TIFF).
     image: PathBuf,
     /// Feature flavour.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = flavour_parser())]
     features: Flavour,
     /// Keep at most N keypoints, the strongest by response (0 = all).
     #[arg(long, default_value_t = 2048)]
@@ -48,19 +49,17 @@ pub struct ExtractArgs {
 }
 
 pub fn run(a: ExtractArgs) -> Result<(), Error> {
-    a.features.check_available()?;
     check_outputs(&[&a.image], &[&a.output])?;
     let source = a.image.display().to_string();
-    let settings = ExtractSettings {
+    let extractor = Extractor::new(ExtractSettings {
         flavour: a.features,
         max_keypoints: a.max_keypoints,
         nms_diameter: a.nms_diameter,
         resize: a.resize,
         max_pixels: a.max_pixels,
-    };
+    })?;
     let bytes = read(&a.image)?;
-    let img = pipeline::decode(&bytes, &source, &settings)?;
-    let features = pipeline::extract(img, &source, &settings, 0)?.features;
+    let features = extractor.extract_encoded(&bytes, &source)?.features;
     let [w, h] = features.image_size;
     let meta = serde_json::json!({
         "features": a.features.name(),

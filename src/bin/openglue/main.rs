@@ -7,12 +7,12 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+mod args;
 mod common;
 mod estimate;
 mod extract;
 mod match_cmd;
 mod match_pairs;
-mod pipeline;
 mod progress;
 mod viz;
 
@@ -48,11 +48,14 @@ enum Command {
     Estimate(estimate::EstimateArgs),
 }
 
+/// `--attention`: the kebab-case names and OpenGlue's own spellings (`favor_relu`, `favor_softmax`).
 #[derive(Clone, Copy, ValueEnum)]
 enum AttentionArg {
     Softmax,
     Linear,
+    #[value(alias = "favor_relu")]
     FavorRelu,
+    #[value(alias = "favor_softmax")]
     FavorSoftmax,
 }
 

@@ -10,17 +10,18 @@
 //! Decode both images, extract features from both (in parallel under the `parallel` feature), run
 //! the matcher (the embedded default model without `--weights`), fit the geometry with MAGSAC++
 //! (PROSAC-ordered by match confidence) on the matched keypoints in original-image pixels, write
-//! [`MatchResult`] as JSON and optionally the visualisation. Images without keypoints, or without
+//! the library's `PairResult` as JSON and optionally the visualisation. Images without keypoints, or without
 //! matches, give a valid empty result (`matches: []`, `found: false`) and exit status 0.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Args;
+use openglue::pipeline::{parse_intrinsics, GeometrySettings};
 use openglue::Error;
 
+use crate::args::{geometry_parser, join, Geometry, PipelineArgs};
 use crate::common::{check_outputs, read, write_atomic};
-use crate::pipeline::{self, join, parse_k, GeometryArg, GeometrySettings, PipelineArgs};
 use crate::viz;
 
 #[derive(Args)]
@@ -38,8 +39,8 @@ pub struct MatchArgs {
     #[arg(long)]
     k1: Option<String>,
     /// Geometry to verify the matches with [default: essential with --k0 and --k1, else fundamental].
-    #[arg(long, value_enum)]
-    geometry: Option<GeometryArg>,
+    #[arg(long, value_parser = geometry_parser())]
+    geometry: Option<Geometry>,
     /// Output JSON.
     #[arg(long, short)]
     output: PathBuf,
@@ -50,34 +51,27 @@ pub struct MatchArgs {
 
 /// Resolves the geometry and the intrinsics from the flags.
 pub fn geometry_settings(
-    geometry: Option<GeometryArg>,
+    geometry: Option<Geometry>,
     k0: Option<&str>,
     k1: Option<&str>,
     threshold: f64,
     seed: u64,
 ) -> Result<GeometrySettings, Error> {
     // A malformed value is reported before the pairing rule: the user fixes what they typed first.
-    let k0 = k0.map(|a| parse_k(a, "--k0")).transpose()?;
-    let k1 = k1.map(|b| parse_k(b, "--k1")).transpose()?;
+    let k0 = k0.map(|a| parse_intrinsics(a, "--k0")).transpose()?;
+    let k1 = k1.map(|b| parse_intrinsics(b, "--k1")).transpose()?;
     let k = match (k0, k1) {
         (Some(a), Some(b)) => Some((a, b)),
         (None, None) => None,
         _ => return Err(Error::invalid("arguments", "--k0 and --k1 must be given together")),
     };
-    let kind = geometry.unwrap_or(if k.is_some() { GeometryArg::Essential } else { GeometryArg::Fundamental });
-    if kind == GeometryArg::Essential && k.is_none() {
-        return Err(Error::invalid("arguments", "--geometry essential needs both --k0 and --k1 (fx,fy,cx,cy)"));
-    }
-    if !(threshold > 0.0 && threshold.is_finite()) {
-        return Err(Error::invalid("--threshold", format!("{threshold} px, expected a finite value > 0")));
-    }
-    Ok(GeometrySettings { kind, k, threshold, seed })
+    let kind = geometry.map_or(Some(GeometrySettings::default_kind(k.is_some())), |g| g.0);
+    GeometrySettings::new(kind, k, threshold, seed)
 }
 
 pub fn run(a: MatchArgs) -> Result<(), Error> {
     let start = Instant::now();
     let p = &a.pipeline;
-    p.features.check_available()?;
     let mut outputs = vec![a.output.as_path()];
     if let Some(v) = &a.viz {
         if v == &a.output {
@@ -91,18 +85,18 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     }
     check_outputs(&inputs, &outputs)?;
     let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), p.threshold, p.seed)?;
-    let settings = p.extract_settings()?;
-    let (model, model_name, model_hash) = p.load_model()?;
+    let extractor = p.extractor()?;
+    let matcher = p.matcher()?;
 
     let (s0, s1) = (a.image0.display().to_string(), a.image1.display().to_string());
     let (b0, b1) = (read(&a.image0)?, read(&a.image1)?);
     let t = Instant::now();
-    let (g0, g1) = join(|| pipeline::decode(&b0, &s0, &settings), || pipeline::decode(&b1, &s1, &settings));
+    let (g0, g1) = join(|| extractor.decode(&b0, &s0), || extractor.decode(&b1, &s1));
     let (g0, g1) = (g0?, g1?);
     let decode_s = t.elapsed().as_secs_f64();
     let timed = |g, s: &str| {
         let t = Instant::now();
-        let r = pipeline::extract(g, s, &settings, 0);
+        let r = extractor.extract(g, s, 0);
         (r, t.elapsed().as_secs_f64())
     };
     let t = Instant::now();
@@ -110,8 +104,8 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     let extract_wall = t.elapsed().as_secs_f64();
     let (f0, f1) = (f0?, f1?);
 
-    let mut result = pipeline::match_and_verify(&model, (&s0, &s1), &f0, &f1, &geom)?;
-    result.settings = pipeline::settings_json(&settings, &model_name, model_hash, &model, &geom);
+    let mut result = matcher.match_and_verify((&s0, &s1), &f0, &f1, &geom)?;
+    result.settings = matcher.settings_json(extractor.settings(), &geom);
     result.seconds.decode = decode_s;
     result.seconds.extract0 = e0;
     result.seconds.extract1 = e1;
@@ -136,8 +130,8 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     write_atomic(&a.output, &json)?;
     if result.matches.is_empty() {
         eprintln!("note: no matches ({} and {} keypoints)", result.keypoints0.len(), result.keypoints1.len());
-    } else if !result.found && geom.kind != GeometryArg::None {
-        eprintln!("note: {} matches, but no {} model with enough support", result.num_matches, geom.kind.name());
+    } else if !result.found && geom.kind.is_some() {
+        eprintln!("note: {} matches, but no {} model with enough support", result.num_matches, result.geometry);
     }
     Ok(())
 }

@@ -7,19 +7,8 @@
 //! ```
 //!
 //! # Pairs file
-//! One pair per line, paths relative to `--image-dir`, tokens separated by white space; blank
-//! lines and lines starting with `#` are ignored. Either
-//! - `path_A path_B`, or
-//! - the MegaDepth / SuperGlue format `path_A path_B rot_A rot_B K_A[9] K_B[9] T_AB[16]` (38
-//!   tokens; further tokens, such as OpenGlue's trailing overlap score, are ignored). `K` are the
-//!   row-major 3×3 intrinsics of the original images; `T_AB` the row-major 4×4 relative pose,
-//!   `X_B = R X_A + t` with `R = T[:3, :3]`, `t = T[:3, 3]` (OpenGlue `parse_pairs_line`); `rot`
-//!   are EXIF-style counter-clockwise quarter turns (0–3) applied to the image before extraction,
-//!   as SuperGlue's `match_pairs.py` does (OpenGlue's loader ignores them; its pairs have 0).
-//!   Keypoints are reported in the original (unrotated) image, so K and T_AB are used unchanged.
-//!
-//! Any other token count, a non-number, a rotation outside 0–3 or a singular K is an error naming
-//! the line; nothing runs then.
+//! `path_A path_B` per line, or the 38-token MegaDepth format with intrinsics, pose and rotations:
+//! see `openglue::pipeline::pairs`. A malformed line is an error naming it; nothing runs then.
 //!
 //! # Outputs
 //! `<output>/<stemA>_<stemB>_<hash>.json` per pair (the schema of `openglue match`; hash: FNV-1a
@@ -45,18 +34,16 @@ use std::time::{Instant, UNIX_EPOCH};
 
 use clap::Args;
 use openglue::features::Features;
-use openglue::geometry::linalg::{self, Mat3};
-use openglue::geometry::metrics;
-use openglue::geometry::solvers::Point;
 use openglue::io::safetensors::read_safetensors;
-use openglue::Error;
+use openglue::pipeline::evaluation::{evaluate_pair, BatchMetrics};
+use openglue::pipeline::pairs::parse_pairs;
+use openglue::pipeline::{fnv1a64, Extractor, GeometrySettings, ImageFeatures, PairResult};
+use openglue::{Error, ModelKind};
 use serde::Serialize;
 
+use crate::args::{geometry_parser, par_map, Geometry, PipelineArgs};
 use crate::common::{check_outputs, read, write_atomic};
 use crate::match_cmd::geometry_settings;
-use crate::pipeline::{
-    self, fnv1a64, par_map, ExtractSettings, GeometryArg, GeometrySettings, ImageFeatures, MatchResult, PipelineArgs,
-};
 use crate::progress::Progress;
 
 #[derive(Args)]
@@ -75,87 +62,8 @@ pub struct MatchPairsArgs {
     #[command(flatten)]
     pipeline: PipelineArgs,
     /// Geometry [default: essential for pairs with intrinsics, else fundamental].
-    #[arg(long, value_enum)]
-    geometry: Option<GeometryArg>,
-}
-
-/// Ground truth of a MegaDepth-format line.
-#[derive(Clone, Debug, PartialEq)]
-pub struct GroundTruth {
-    pub rot0: u8,
-    pub rot1: u8,
-    pub k0: Mat3,
-    pub k1: Mat3,
-    pub r: Mat3,
-    pub t: [f64; 3],
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct Pair {
-    /// 1-based line number.
-    pub line: usize,
-    pub image0: String,
-    pub image1: String,
-    pub gt: Option<GroundTruth>,
-}
-
-/// Parses a pairs file (see the module docs).
-pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>, Error> {
-    let mut pairs = Vec::new();
-    for (i, raw) in text.lines().enumerate() {
-        let line = raw.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let bad = |why: String| Error::format(src, format!("line {}: {why}", i + 1));
-        let tok: Vec<&str> = line.split_whitespace().collect();
-        let gt = match tok.len() {
-            2 => None,
-            n if n >= 38 => {
-                let num = |k: usize| -> Result<f64, Error> {
-                    tok[k]
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|v| v.is_finite())
-                        .ok_or_else(|| bad(format!("token {} is '{}', expected a finite number", k + 1, tok[k])))
-                };
-                let rot = |k: usize| -> Result<u8, Error> {
-                    match tok[k].parse::<i64>() {
-                        Ok(v) if (0..=3).contains(&v) => Ok(v as u8),
-                        _ => Err(bad(format!(
-                            "token {} (rotation of image {}) is '{}', expected 0, 1, 2 or 3 quarter turns",
-                            k + 1,
-                            k - 2,
-                            tok[k]
-                        ))),
-                    }
-                };
-                let mut v = [0.0; 34];
-                for (j, x) in v.iter_mut().enumerate() {
-                    *x = num(4 + j)?;
-                }
-                let k0 = linalg::from_row_major(&v[0..9]);
-                let k1 = linalg::from_row_major(&v[9..18]);
-                for (name, k) in [("K_A", &k0), ("K_B", &k1)] {
-                    if linalg::inverse(k).is_none() || k[0][0] == 0.0 || k[1][1] == 0.0 {
-                        return Err(bad(format!("{name} {k:?} is singular (or has a zero focal length)")));
-                    }
-                }
-                let m = &v[18..34];
-                let r = [[m[0], m[1], m[2]], [m[4], m[5], m[6]], [m[8], m[9], m[10]]];
-                let t = [m[3], m[7], m[11]];
-                Some(GroundTruth { rot0: rot(2)?, rot1: rot(3)?, k0, k1, r, t })
-            }
-            n => {
-                return Err(bad(format!(
-                    "{n} tokens, expected 2 (path_A path_B) or at least 38 (path_A path_B rot_A rot_B K_A[9] K_B[9] \
-                     T_AB[16], MegaDepth format)"
-                )))
-            }
-        };
-        pairs.push(Pair { line: i + 1, image0: tok[0].into(), image1: tok[1].into(), gt });
-    }
-    Ok(pairs)
+    #[arg(long, value_parser = geometry_parser())]
+    geometry: Option<Geometry>,
 }
 
 fn stem(path: &str, max: usize) -> String {
@@ -225,16 +133,12 @@ fn file_stamp(path: &Path) -> (u64, u128) {
 }
 
 /// Loads the features of one image from the cache, or extracts and caches them.
-fn features_for(
-    key: &ImageKey,
-    image_dir: &Path,
-    cache_dir: &Path,
-    settings: &ExtractSettings,
-) -> Result<Loaded, Error> {
+fn features_for(key: &ImageKey, image_dir: &Path, cache_dir: &Path, extractor: &Extractor) -> Result<Loaded, Error> {
     let t = Instant::now();
     let path = image_dir.join(&key.0);
     let source = path.display().to_string();
-    let cache_key = serde_json::json!({ "image": source, "rotation": key.1, "extract": settings.to_json() });
+    let cache_key =
+        serde_json::json!({ "image": source, "rotation": key.1, "extract": extractor.settings().to_json() });
     let h = fnv1a64(cache_key.to_string().as_bytes());
     let cache_path = cache_dir.join(format!("{}_{h:016x}.safetensors", stem(&key.0, 60)));
     let (len, mtime) = file_stamp(&path);
@@ -259,8 +163,8 @@ fn features_for(
         }
     }
     let bytes = read(&path)?;
-    let img = pipeline::decode(&bytes, &source, settings)?;
-    let f = pipeline::extract(img, &source, settings, key.1)?;
+    let img = extractor.decode(&bytes, &source)?;
+    let f = extractor.extract(img, &source, key.1)?;
     let meta = serde_json::json!({
         "key": cache_key,
         "original_size": f.original_size,
@@ -273,21 +177,7 @@ fn features_for(
     Ok(Loaded { features: Arc::new(f), from_cache: false, seconds: t.elapsed().as_secs_f64() })
 }
 
-/// Precision, matching score and pose error of one result against its ground truth.
-fn evaluate(r: &MatchResult, gt: &GroundTruth) -> Result<(f64, f64, f64), Error> {
-    let m0: Vec<Point> =
-        r.matches.iter().map(|&[i, _]| [r.keypoints0[i][0] as f64, r.keypoints0[i][1] as f64]).collect();
-    let m1: Vec<Point> =
-        r.matches.iter().map(|&[_, j]| [r.keypoints1[j][0] as f64, r.keypoints1[j][1] as f64]).collect();
-    let (p, ms) = metrics::precision_matching_score(&m0, &m1, &gt.k0, &gt.k1, &gt.r, &gt.t, r.keypoints0.len(), 5e-4)?;
-    let err = match (r.found, r.r, r.t) {
-        (true, Some(rr), Some(tt)) => metrics::pose_error_deg(&gt.r, &gt.t, &rr, &tt),
-        _ => f64::INFINITY,
-    };
-    Ok((p, ms, err))
-}
-
-fn check_in_range(r: &MatchResult) -> bool {
+fn check_in_range(r: &PairResult) -> bool {
     let k = r.matches.len();
     r.confidence.len() == k
         && r.inliers.len() == k
@@ -297,8 +187,8 @@ fn check_in_range(r: &MatchResult) -> bool {
 pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let start = Instant::now();
     let pl = &a.pipeline;
-    pl.features.check_available()?;
-    let settings = pl.extract_settings()?;
+    let extractor = pl.extractor()?;
+    let settings = extractor.settings().clone();
     let src = a.pairs.display().to_string();
     let bytes = read(&a.pairs)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
@@ -310,23 +200,29 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let mut geoms = Vec::with_capacity(pairs.len());
     for p in &pairs {
         let g = match (&p.gt, a.geometry) {
-            (Some(gt), g) => GeometrySettings {
-                kind: g.unwrap_or(GeometryArg::Essential),
-                k: Some((gt.k0, gt.k1)),
-                threshold: pl.threshold,
-                seed: pl.seed,
-            },
-            (None, Some(GeometryArg::Essential)) => {
+            (Some(gt), g) => GeometrySettings::new(
+                g.map_or(Some(ModelKind::Essential), |g| g.0),
+                Some((gt.k0, gt.k1)),
+                pl.threshold,
+                pl.seed,
+            )?,
+            (None, Some(Geometry(Some(ModelKind::Essential)))) => {
                 return Err(Error::format(
                     &src,
                     format!("line {}: --geometry essential needs intrinsics, but the line has none", p.line),
                 ))
             }
-            (None, g) => geometry_settings(g.or(Some(GeometryArg::Fundamental)), None, None, pl.threshold, pl.seed)?,
+            (None, g) => geometry_settings(
+                g.or(Some(Geometry(Some(ModelKind::Fundamental)))),
+                None,
+                None,
+                pl.threshold,
+                pl.seed,
+            )?,
         };
         geoms.push(g);
     }
-    let (model, model_name, model_hash) = pl.load_model()?;
+    let matcher = pl.matcher()?;
     let cache_dir = a.cache.clone().unwrap_or_else(|| a.output.join("features"));
     for d in [&a.output, &cache_dir] {
         std::fs::create_dir_all(d).map_err(|e| Error::Io {
@@ -341,7 +237,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let mut seen = BTreeMap::new();
     let mut duplicates = 0;
     let mut is_duplicate = vec![false; pairs.len()];
-    let mut results: Vec<Option<MatchResult>> = vec![None; pairs.len()];
+    let mut results: Vec<Option<PairResult>> = vec![None; pairs.len()];
     let mut todo = Vec::new();
     for (idx, p) in pairs.iter().enumerate() {
         let rot = p.gt.as_ref().map_or((0, 0), |g| (g.rot0, g.rot1));
@@ -351,7 +247,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             is_duplicate[idx] = true;
             continue;
         }
-        let expected = pipeline::settings_json(&settings, &model_name, model_hash, &model, &geoms[idx]);
+        let expected = matcher.settings_json(&settings, &geoms[idx]);
         let mut expected = serde_json::json!({ "pipeline": expected, "rotation0": rot.0, "rotation1": rot.1 });
         // Resume compares this hash of the settings as serialised from memory (never a float parsed
         // back from JSON, which need not round-trip exactly).
@@ -359,7 +255,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         expected["key"] = key.clone().into();
         let existing = std::fs::read(a.output.join(&name))
             .ok()
-            .and_then(|b| serde_json::from_slice::<MatchResult>(&b).ok())
+            .and_then(|b| serde_json::from_slice::<PairResult>(&b).ok())
             .filter(|r| r.settings.get("key").and_then(|k| k.as_str()) == Some(key.as_str()) && check_in_range(r));
         match existing {
             Some(r) => results[idx] = Some(r),
@@ -380,7 +276,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     keys.dedup();
     let bar = Progress::new("features", keys.len());
     let loaded = par_map(&keys, |k| {
-        let r = features_for(k, &a.image_dir, &cache_dir, &settings);
+        let r = features_for(k, &a.image_dir, &cache_dir, &extractor);
         bar.inc();
         r
     });
@@ -408,8 +304,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             let l0 = get((p.image0.clone(), rot.0))?;
             let l1 = get((p.image1.clone(), rot.1))?;
             let t = Instant::now();
-            let mut r =
-                pipeline::match_and_verify(&model, (&p.image0, &p.image1), &l0.features, &l1.features, &geoms[*idx])?;
+            let mut r = matcher.match_and_verify((&p.image0, &p.image1), &l0.features, &l1.features, &geoms[*idx])?;
             r.settings = expected.clone();
             r.seconds.extract0 = l0.seconds;
             r.seconds.extract1 = l1.seconds;
@@ -417,7 +312,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             let mut json = serde_json::to_vec(&r).map_err(|e| Error::format("<json>", e.to_string()))?;
             json.push(b'\n');
             write_atomic(&a.output.join(name), &json)?;
-            Ok::<MatchResult, Error>(r)
+            Ok::<PairResult, Error>(r)
         })();
         bar.inc();
         r
@@ -445,42 +340,18 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     }
 
     // Metrics over the pairs with ground truth that have a result.
-    let mut prec = Vec::new();
-    let mut mscore = Vec::new();
-    let mut errors = Vec::new();
+    let mut evaluated = Vec::new();
     let mut essential_only = true;
     let mut with_gt = 0;
     for ((p, r), _) in pairs.iter().zip(&results).zip(&is_duplicate).filter(|(_, d)| !**d) {
         let Some(gt) = &p.gt else { continue };
         with_gt += 1;
         let Some(r) = r else { continue };
-        let (pr, ms, err) = evaluate(r, gt)?;
-        prec.push(pr);
-        mscore.push(ms);
-        errors.push(err);
+        evaluated.push(evaluate_pair(r, gt)?);
         essential_only &= r.geometry == "essential";
     }
-    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
-    let metrics = (with_gt > 0).then(|| {
-        let auc = metrics::pose_auc(&errors, &[5.0, 10.0, 20.0]);
-        let mut m = serde_json::json!({
-            "pairs_with_ground_truth": with_gt,
-            "pairs_evaluated": prec.len(),
-            "epipolar_threshold": 5e-4,
-            "precision": mean(&prec),
-            "matching_score": mean(&mscore),
-        });
-        if essential_only {
-            m["pose_auc"] = serde_json::json!({ "5": auc[0], "10": auc[1], "20": auc[2] });
-            m["mAA@10"] = serde_json::json!(metrics::mean_average_accuracy(&errors, 10));
-            let finite: Vec<f64> = errors.iter().copied().filter(|e| e.is_finite()).collect();
-            m["pose_failures"] = serde_json::json!(errors.len() - finite.len());
-        } else {
-            m["pose_auc"] = serde_json::Value::Null;
-            m["pose_auc_note"] = "pose AUC needs --geometry essential".into();
-        }
-        m
-    });
+    let batch_metrics = (with_gt > 0).then(|| BatchMetrics::aggregate(with_gt, &evaluated, essential_only));
+    let metrics = batch_metrics.as_ref().map(BatchMetrics::to_json);
     let failed = failures.len();
     let summary = Summary {
         pairs_file: src.clone(),
@@ -496,9 +367,9 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         metrics: metrics.clone(),
         settings: serde_json::json!({
             "extract": settings.to_json(),
-            "weights": model_name,
-            "weights_fnv1a64": format!("{model_hash:016x}"),
-            "match_threshold": model.config.match_threshold,
+            "weights": matcher.name(),
+            "weights_fnv1a64": format!("{:016x}", matcher.weights_fnv1a64()),
+            "match_threshold": matcher.model().config.match_threshold,
             "threshold": pl.threshold,
             "seed": pl.seed,
             "cache": cache_dir.display().to_string(),
@@ -519,18 +390,12 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         summary.seconds,
         summary_path.display()
     );
-    if let Some(m) = &metrics {
-        let _ = writeln!(report, "metrics over {} of {} pairs with ground truth:", prec.len(), with_gt);
-        let _ = writeln!(report, "  precision      {:.4}", mean(&prec));
-        let _ = writeln!(report, "  matching score {:.4}", mean(&mscore));
-        if essential_only {
-            let _ = writeln!(
-                report,
-                "  pose AUC@5/10/20 {:.4} / {:.4} / {:.4}",
-                m["pose_auc"]["5"].as_f64().unwrap_or(0.0),
-                m["pose_auc"]["10"].as_f64().unwrap_or(0.0),
-                m["pose_auc"]["20"].as_f64().unwrap_or(0.0)
-            );
+    if let Some(m) = &batch_metrics {
+        let _ = writeln!(report, "metrics over {} of {} pairs with ground truth:", m.pairs_evaluated, with_gt);
+        let _ = writeln!(report, "  precision      {:.4}", m.precision);
+        let _ = writeln!(report, "  matching score {:.4}", m.matching_score);
+        if let Some(auc) = m.pose_auc {
+            let _ = writeln!(report, "  pose AUC@5/10/20 {:.4} / {:.4} / {:.4}", auc[0], auc[1], auc[2]);
         }
     }
     {

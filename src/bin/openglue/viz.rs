@@ -9,7 +9,7 @@
 use image::RgbImage;
 use openglue::Error;
 
-use crate::pipeline::MatchResult;
+use openglue::PairResult;
 
 /// Decodes an image for display (any colour type, 8 or 16 bits, becomes 8-bit RGB).
 pub fn decode_rgb(bytes: &[u8], source: &str) -> Result<RgbImage, Error> {
@@ -66,7 +66,7 @@ pub fn draw_line(img: &mut RgbImage, (mut x0, mut y0): (f32, f32), (mut x1, mut 
 }
 
 /// Renders the side-by-side image of `r` over `img0`, `img1` (see the module docs).
-pub fn render(img0: &RgbImage, img1: &RgbImage, r: &MatchResult) -> RgbImage {
+pub fn render(img0: &RgbImage, img1: &RgbImage, r: &PairResult) -> RgbImage {
     let (w0, h0) = img0.dimensions();
     let (w1, h1) = img1.dimensions();
     let mut out = RgbImage::new(w0 + w1, h0.max(h1));

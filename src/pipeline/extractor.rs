@@ -1,0 +1,241 @@
+//! Image → features, with each flavour's input conventions and the mapping back to the original
+//! image.
+//!
+//! Frames: features are computed on the *processed* image `rot90ᵏ(resize(original))`, where `k` is
+//! an EXIF-style rotation in counter-clockwise quarter turns (as `np.rot90`; 0 unless a MegaDepth
+//! pairs line asks for one). [`ImageFeatures::keypoints_original`] maps keypoints back to the
+//! *original* image: first the rotation is undone exactly, then the resize through the pixel-centre
+//! convention of OpenCV's `INTER_LINEAR`, `x₀ = (x + ½)·W₀/W − ½` (likewise `y`).
+
+use crate::core::error::{Error, Result};
+use crate::core::image::{resize_bilinear, GrayImage, DEFAULT_MAX_PIXELS};
+use crate::features::sift::{sift_kornia, sift_opencv, SiftKorniaConfig, SiftOpencvConfig};
+use crate::features::Features;
+
+/// A local-feature flavour: what the detector and descriptor compute.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Flavour {
+    /// OpenGlue's `OPENCV_SIFT`: cv2 SIFT without contrast/edge rejection, NMS, top-k, RootSIFT,
+    /// on OpenCV's 8-bit grey levels.
+    SiftOpencv,
+    /// kornia 0.9.2 SIFT as OpenGlue's `models/features/sift.py` configures it (DoG, NMS, top-k,
+    /// RootSIFT), on grey levels / 255.
+    SiftKornia,
+}
+
+impl Flavour {
+    /// Every flavour, in the order the CLI lists them.
+    pub const ALL: [Flavour; 2] = [Flavour::SiftOpencv, Flavour::SiftKornia];
+
+    /// The flavour's name on the command line and in outputs (`sift-opencv`, `sift-kornia`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Flavour::SiftOpencv => "sift-opencv",
+            Flavour::SiftKornia => "sift-kornia",
+        }
+    }
+
+    /// The flavour called `name` (also accepts `_` for `-`).
+    pub fn from_name(name: &str) -> Result<Flavour> {
+        let wanted = name.replace('_', "-");
+        Flavour::ALL
+            .into_iter()
+            .find(|f| f.name() == wanted)
+            .ok_or_else(|| Error::invalid("feature flavour", format!("'{name}', expected sift-opencv or sift-kornia")))
+    }
+
+    /// Descriptor width `D` of the flavour.
+    pub fn descriptor_dim(self) -> usize {
+        128
+    }
+}
+
+impl std::str::FromStr for Flavour {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Flavour> {
+        Flavour::from_name(s)
+    }
+}
+
+/// Everything that decides the features of an image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExtractSettings {
+    /// Detector and descriptor.
+    pub flavour: Flavour,
+    /// Keep at most this many keypoints, the strongest by response (0 = all).
+    pub max_keypoints: usize,
+    /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it). The kornia flavour's NMS is a
+    /// square window of `round(nms_diameter)` pixels.
+    pub nms_diameter: f32,
+    /// Resize to `(width, height)` before extraction; `None` keeps the original size.
+    pub resize: Option<(usize, usize)>,
+    /// Refuse images, and resize targets, with more pixels than this.
+    pub max_pixels: u64,
+}
+
+impl Default for ExtractSettings {
+    /// What `openglue match` uses: `sift-opencv`, 2048 keypoints, NMS diameter 9, original size.
+    fn default() -> Self {
+        ExtractSettings {
+            flavour: Flavour::SiftOpencv,
+            max_keypoints: 2048,
+            nms_diameter: 9.0,
+            resize: None,
+            max_pixels: DEFAULT_MAX_PIXELS,
+        }
+    }
+}
+
+impl ExtractSettings {
+    /// The settings that change the features, as JSON (the CLI's cache key and outputs' record).
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "features": self.flavour.name(),
+            "max_keypoints": self.max_keypoints,
+            "nms_diameter": self.nms_diameter,
+            "resize": match self.resize { Some((w, h)) => format!("{w}x{h}"), None => "original".into() },
+            "rootsift": true,
+        })
+    }
+}
+
+/// One image's features with what is needed to map them back to the original image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageFeatures {
+    /// Features in the processed frame (see the module docs).
+    pub features: Features,
+    /// `[W, H]` of the original image.
+    pub original_size: [u32; 2],
+    /// Counter-clockwise quarter turns applied after resizing (0..=3).
+    pub rotation: u8,
+}
+
+impl ImageFeatures {
+    /// Keypoints `(x, y)` in original-image pixels, pixel centres at integers (see the module docs).
+    pub fn keypoints_original(&self) -> Vec<[f32; 2]> {
+        let [pw, ph] = self.features.image_size;
+        // Size before the rotation (the resized image).
+        let (rw, rh) = if self.rotation % 2 == 1 { (ph as f64, pw as f64) } else { (pw as f64, ph as f64) };
+        let (sx, sy) = (self.original_size[0] as f64 / rw, self.original_size[1] as f64 / rh);
+        self.features
+            .keypoints
+            .iter()
+            .map(|&[x, y]| {
+                let (mut x, mut y) = (x as f64, y as f64);
+                // Undo the quarter turns one by one. A CCW turn of a w×h image maps
+                // (x, y) → (y, w − 1 − x); its inverse is (x', y') → (w − 1 − y', x'), and before
+                // the turn the width was the current height.
+                let (mut w, mut h) = (pw as f64, ph as f64);
+                for _ in 0..self.rotation % 4 {
+                    (x, y) = (h - 1.0 - y, x);
+                    (w, h) = (h, w);
+                }
+                [((x + 0.5) * sx - 0.5) as f32, ((y + 0.5) * sy - 0.5) as f32]
+            })
+            .collect()
+    }
+}
+
+/// Extracts features as `openglue extract`, `match` and `match-pairs` do.
+///
+/// ```
+/// use openglue::{Extractor, ExtractSettings, GrayImage};
+/// // A 64×64 checkerboard of 8-bit grey levels (stored as f32).
+/// let pixels = (0..64 * 64).map(|i| if (i % 64 / 8 + i / 64 / 8) % 2 == 0 { 40.0 } else { 200.0 }).collect();
+/// let image = GrayImage { width: 64, height: 64, pixels };
+/// let extractor = Extractor::new(ExtractSettings { max_keypoints: 100, ..Default::default() })?;
+/// let features = extractor.extract(image, "checkerboard", 0)?;
+/// assert!(features.features.len() <= 100);
+/// # Ok::<(), openglue::Error>(())
+/// ```
+#[derive(Clone, Debug, PartialEq)]
+pub struct Extractor {
+    settings: ExtractSettings,
+}
+
+impl Extractor {
+    /// Checks the settings (a finite NMS diameter; a resize target within `max_pixels`).
+    pub fn new(settings: ExtractSettings) -> Result<Extractor> {
+        if !settings.nms_diameter.is_finite() {
+            return Err(Error::invalid(
+                "--nms-diameter",
+                format!("{}, expected a finite number", settings.nms_diameter),
+            ));
+        }
+        if let Some((w, h)) = settings.resize {
+            if (w as u64).saturating_mul(h as u64) > settings.max_pixels {
+                return Err(Error::Config(format!(
+                    "--resize {w}x{h} is {} pixels, more than --max-pixels {}",
+                    w as u128 * h as u128,
+                    settings.max_pixels
+                )));
+            }
+        }
+        Ok(Extractor { settings })
+    }
+
+    /// The settings this extractor was made with.
+    pub fn settings(&self) -> &ExtractSettings {
+        &self.settings
+    }
+
+    /// Decodes an encoded image (PNG, JPEG, PNM, TIFF; grey, RGB or RGBA; 8 or 16 bits) to OpenCV's
+    /// 8-bit grey, refusing more than `max_pixels` pixels. `source` names the image in errors.
+    #[cfg(feature = "images")]
+    pub fn decode(&self, bytes: &[u8], source: &str) -> Result<GrayImage> {
+        crate::io::image::decode_gray_opencv(bytes, source, self.settings.max_pixels)
+    }
+
+    /// [`Extractor::decode`], then [`Extractor::extract`] without rotation.
+    #[cfg(feature = "images")]
+    pub fn extract_encoded(&self, bytes: &[u8], source: &str) -> Result<ImageFeatures> {
+        self.extract(self.decode(bytes, source)?, source, 0)
+    }
+
+    /// Resizes, rotates by `rotation` counter-clockwise quarter turns and extracts features.
+    ///
+    /// `image` holds 8-bit grey levels 0..=255 as f32 (what [`Extractor::decode`] gives); each
+    /// flavour gets the input its reference takes: `sift-opencv` the grey levels, `sift-kornia`
+    /// `(level / 255)` computed in f64 and rounded to f32, as OpenGlue feeds kornia. `source`
+    /// names the image in errors.
+    pub fn extract(&self, image: GrayImage, source: &str, rotation: u8) -> Result<ImageFeatures> {
+        let settings = &self.settings;
+        let original_size = [image.width as u32, image.height as u32];
+        let mut img = image;
+        if let Some((w, h)) = settings.resize {
+            img = resize_bilinear(&img, w, h)?;
+        }
+        if !rotation.is_multiple_of(4) {
+            img = img.rot90(rotation);
+        }
+        if img.width < 2 || img.height < 2 {
+            // After a resize the size is the caller's choice, not the file's: say which one is too small.
+            let what = match settings.resize {
+                Some((w, h)) => format!("--resize {w}x{h} makes the image {}×{}", img.width, img.height),
+                None => format!("image is {}×{}", img.width, img.height),
+            };
+            return Err(Error::Io { path: source.into(), message: format!("{what}, expected at least 2×2 pixels") });
+        }
+        let features = match settings.flavour {
+            Flavour::SiftOpencv => {
+                let config = SiftOpencvConfig {
+                    max_keypoints: settings.max_keypoints,
+                    nms_diameter: settings.nms_diameter,
+                    rootsift: true,
+                };
+                sift_opencv(&img, &config)?
+            }
+            Flavour::SiftKornia => {
+                for v in img.pixels.iter_mut() {
+                    *v = (*v as f64 / 255.0) as f32;
+                }
+                let nms = if settings.nms_diameter > 0.0 { settings.nms_diameter.round() as usize } else { 0 };
+                let config =
+                    SiftKorniaConfig { max_keypoints: settings.max_keypoints, nms_diameter: nms, rootsift: true };
+                sift_kornia(&img, &config)?
+            }
+        };
+        Ok(ImageFeatures { features, original_size, rotation: rotation % 4 })
+    }
+}

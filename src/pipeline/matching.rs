@@ -1,0 +1,322 @@
+//! Features of two images → matches → verified two-view geometry, as `openglue match` computes it.
+
+use std::time::Instant;
+
+use crate::core::error::{Error, Result};
+use crate::features::SideInfoMethod;
+use crate::geometry::linalg::Mat3;
+use crate::geometry::magsac::{self, MagsacConfig, ModelKind};
+use crate::geometry::solvers::Point;
+use crate::nn::{ConfigHints, OpenGlue};
+use crate::pipeline::extractor::{ExtractSettings, Flavour, ImageFeatures};
+
+/// The default model's weights (D = 128, 6 stages, 4 heads, softmax attention, `scale_rotation`
+/// side information, residual; its configuration is stored in the file's metadata). See
+/// `fixtures/models/README.md` for its training and evaluation.
+#[cfg(feature = "default-model")]
+pub const DEFAULT_MODEL: &[u8] = include_bytes!("../../fixtures/models/default.safetensors");
+
+/// How the embedded default model is named in messages and outputs.
+pub const DEFAULT_MODEL_NAME: &str = "<embedded default model fixtures/models/default.safetensors>";
+
+/// The name of a geometry choice in settings and outputs: `essential`, `fundamental`,
+/// `homography`, or `none` for no verification.
+pub fn geometry_name(kind: Option<ModelKind>) -> &'static str {
+    match kind {
+        Some(ModelKind::Essential) => "essential",
+        Some(ModelKind::Fundamental) => "fundamental",
+        Some(ModelKind::Homography) => "homography",
+        None => "none",
+    }
+}
+
+/// The geometry choice called `name` (see [`geometry_name`]): `Ok(None)` for `none`.
+pub fn parse_geometry(name: &str) -> Result<Option<ModelKind>> {
+    match name {
+        "essential" => Ok(Some(ModelKind::Essential)),
+        "fundamental" => Ok(Some(ModelKind::Fundamental)),
+        "homography" => Ok(Some(ModelKind::Homography)),
+        "none" => Ok(None),
+        _ => Err(Error::invalid("geometry", format!("'{name}', expected essential, fundamental, homography or none"))),
+    }
+}
+
+/// `fx,fy,cx,cy` → `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`; `what` names the value in errors.
+pub fn parse_intrinsics(s: &str, what: &str) -> Result<Mat3> {
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    let nums: Option<Vec<f64>> = v.iter().map(|x| x.parse::<f64>().ok().filter(|f| f.is_finite())).collect();
+    match nums {
+        Some(n) if n.len() == 4 && n[0] > 0.0 && n[1] > 0.0 => Ok(magsac::intrinsics(n[0], n[1], n[2], n[3])),
+        _ => Err(Error::invalid(what, format!("'{s}', expected fx,fy,cx,cy (four finite numbers, fx, fy > 0)"))),
+    }
+}
+
+/// How the matches of one pair are verified.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GeometrySettings {
+    /// The model MAGSAC++ fits; `None` skips verification (every match is reported as an outlier).
+    pub kind: Option<ModelKind>,
+    /// `(K0, K1)` of the original images, required for the essential matrix.
+    pub intrinsics: Option<(Mat3, Mat3)>,
+    /// Maximum inlier residual in pixels (Sampson distance for E and F, transfer error for H).
+    pub threshold: f64,
+    /// Seed of the MAGSAC++ sampler.
+    pub seed: u64,
+}
+
+impl Default for GeometrySettings {
+    /// What `openglue match` uses without intrinsics: fundamental, 1 px, seed 0.
+    fn default() -> Self {
+        GeometrySettings { kind: Some(ModelKind::Fundamental), intrinsics: None, threshold: 1.0, seed: 0 }
+    }
+}
+
+impl GeometrySettings {
+    /// Checks the combination: essential needs intrinsics; the threshold is finite and positive.
+    pub fn new(kind: Option<ModelKind>, intrinsics: Option<(Mat3, Mat3)>, threshold: f64, seed: u64) -> Result<Self> {
+        if kind == Some(ModelKind::Essential) && intrinsics.is_none() {
+            return Err(Error::invalid("arguments", "--geometry essential needs both --k0 and --k1 (fx,fy,cx,cy)"));
+        }
+        if !(threshold > 0.0 && threshold.is_finite()) {
+            return Err(Error::invalid("--threshold", format!("{threshold} px, expected a finite value > 0")));
+        }
+        Ok(GeometrySettings { kind, intrinsics, threshold, seed })
+    }
+
+    /// The default choice: essential when both images' intrinsics are known, else fundamental.
+    pub fn default_kind(has_intrinsics: bool) -> ModelKind {
+        if has_intrinsics {
+            ModelKind::Essential
+        } else {
+            ModelKind::Fundamental
+        }
+    }
+}
+
+/// Wall-clock seconds per stage.
+#[derive(Clone, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[non_exhaustive]
+pub struct Seconds {
+    /// Decoding both images.
+    pub decode: f64,
+    /// Extracting image 0's features.
+    pub extract0: f64,
+    /// Extracting image 1's features.
+    pub extract1: f64,
+    /// Wall time of both extractions (they run in parallel under the `parallel` feature).
+    #[cfg_attr(feature = "serde", serde(skip_serializing_if = "Option::is_none", default))]
+    pub extract_wall: Option<f64>,
+    /// The matcher.
+    #[cfg_attr(feature = "serde", serde(rename = "match"))]
+    pub match_: f64,
+    /// The robust fit.
+    pub geometry: f64,
+    /// Drawing the matches (CLI `--viz`).
+    #[cfg_attr(feature = "serde", serde(skip_serializing_if = "Option::is_none", default))]
+    pub viz: Option<f64>,
+    /// The whole pair.
+    pub total: f64,
+}
+
+/// The result of one pair: what `openglue match` writes as JSON, field for field.
+#[derive(Clone, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[non_exhaustive]
+pub struct PairResult {
+    /// Name of image 0 (its path in the CLI).
+    pub image0: String,
+    /// Name of image 1.
+    pub image1: String,
+    /// `[W, H]` of original image 0.
+    pub image_size0: [u32; 2],
+    /// `[W, H]` of original image 1.
+    pub image_size1: [u32; 2],
+    /// Keypoints of image 0 in original-image pixels (x, y; pixel centres at integers).
+    pub keypoints0: Vec<[f32; 2]>,
+    /// Keypoints of image 1 in original-image pixels.
+    pub keypoints1: Vec<[f32; 2]>,
+    /// `K × 2` index pairs `[i, j]`: keypoints0[i] ↔ keypoints1[j], in increasing i.
+    pub matches: Vec<[usize; 2]>,
+    /// Matcher confidence per match, `exp(log_assignment)`.
+    pub confidence: Vec<f64>,
+    /// Per match: within `threshold` px of the estimated model.
+    pub inliers: Vec<bool>,
+    /// `K`, the number of matches.
+    pub num_matches: usize,
+    /// The fitted model's kind (see [`geometry_name`]).
+    pub geometry: String,
+    /// Whether a model with enough support was found.
+    pub found: bool,
+    /// E (calibrated, `x̃1ᵀ E x̃0 = 0` on `K⁻¹`-normalised points), F or H (pixels), row-major;
+    /// `None` when not found.
+    pub model: Option<Mat3>,
+    /// For essential: `X1 = R X0 + t`.
+    #[cfg_attr(feature = "serde", serde(rename = "R", skip_serializing_if = "Option::is_none", default))]
+    pub r: Option<Mat3>,
+    /// For essential: the translation, |t| = 1.
+    #[cfg_attr(feature = "serde", serde(skip_serializing_if = "Option::is_none", default))]
+    pub t: Option<[f64; 3]>,
+    /// Number of inliers.
+    pub num_inliers: usize,
+    /// MAGSAC++ score `1 / loss`; `None` when not found.
+    pub score: Option<f64>,
+    /// The settings that produced this result (features, matcher, geometry), as
+    /// [`Matcher::settings_json`] writes them; `null` until the caller sets them.
+    pub settings: serde_json::Value,
+    /// Seconds per stage.
+    pub seconds: Seconds,
+}
+
+/// A loaded matcher model with the name and hash that outputs record.
+#[derive(Clone, Debug)]
+pub struct Matcher {
+    model: OpenGlue<f32>,
+    name: String,
+    weights_fnv1a64: u64,
+}
+
+impl Matcher {
+    /// Loads weights from memory (safetensors, Lightning `.ckpt` or `.pth`); `name` names them in
+    /// errors and outputs. `match_threshold` overrides the stored one (else 0.2).
+    pub fn from_bytes(bytes: &[u8], name: &str, match_threshold: Option<f64>) -> Result<Matcher> {
+        let hints = ConfigHints { match_threshold, ..Default::default() };
+        let model = OpenGlue::<f32>::from_bytes(bytes, name, &hints)?;
+        Ok(Matcher { model, name: name.to_string(), weights_fnv1a64: fnv1a64(bytes) })
+    }
+
+    /// The embedded default model ([`DEFAULT_MODEL`]), with an optional match threshold.
+    #[cfg(feature = "default-model")]
+    pub fn default_model(match_threshold: Option<f64>) -> Result<Matcher> {
+        Matcher::from_bytes(DEFAULT_MODEL, DEFAULT_MODEL_NAME, match_threshold)
+    }
+
+    /// The network.
+    pub fn model(&self) -> &OpenGlue<f32> {
+        &self.model
+    }
+
+    /// The weights' name (a path, or [`DEFAULT_MODEL_NAME`]).
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// FNV-1a (64 bits) of the weights file's bytes, as outputs record it.
+    pub fn weights_fnv1a64(&self) -> u64 {
+        self.weights_fnv1a64
+    }
+
+    /// Checks that the model was built for features of `flavour` (descriptor width, side
+    /// information), so that a model that does not fit fails before any image work.
+    pub fn check_fits(&self, flavour: Flavour) -> Result<()> {
+        let c = &self.model.config;
+        let mut problems = Vec::new();
+        let d = flavour.descriptor_dim();
+        if c.descriptor_dim != d {
+            problems.push(format!(
+                "it expects descriptors of width D = {}, but {} descriptors have width {d}",
+                c.descriptor_dim,
+                flavour.name()
+            ));
+        }
+        if c.side_info == SideInfoMethod::Affine {
+            problems.push(format!(
+                "its side information is 'affine' (full affine shapes), but {} keypoints have similarity frames \
+                 (scale and orientation only); expected none, scale, rotation or scale_rotation",
+                flavour.name()
+            ));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::mismatch(
+                format!("model {}", self.name),
+                format!("does not fit --features {}: {}", flavour.name(), problems.join("; ")),
+            ))
+        }
+    }
+
+    /// Matches two images' features and verifies the matches with MAGSAC++ (PROSAC-ordered by
+    /// match confidence) on original-image keypoints. `names` fill `image0`/`image1`;
+    /// `seconds.match_` and `seconds.geometry` are set, the caller fills the other stages and
+    /// `settings` ([`Matcher::settings_json`]).
+    pub fn match_and_verify(
+        &self,
+        names: (&str, &str),
+        f0: &ImageFeatures,
+        f1: &ImageFeatures,
+        geom: &GeometrySettings,
+    ) -> Result<PairResult> {
+        let t = Instant::now();
+        let out = self.model.match_features(&f0.features, &f1.features)?;
+        let pairs = out.matches.pairs();
+        let confidence: Vec<f64> = pairs.iter().map(|&(i, _)| out.matches.matching_scores0[i]).collect();
+        let match_s = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let kp0 = f0.keypoints_original();
+        let kp1 = f1.keypoints_original();
+        let x0: Vec<Point> = pairs.iter().map(|&(i, _)| [kp0[i][0] as f64, kp0[i][1] as f64]).collect();
+        let x1: Vec<Point> = pairs.iter().map(|&(_, j)| [kp1[j][0] as f64, kp1[j][1] as f64]).collect();
+        let mut est = None;
+        if let Some(kind) = geom.kind {
+            if x0.len() >= kind.sample_size() {
+                let cfg = MagsacConfig {
+                    threshold: geom.threshold,
+                    seed: geom.seed,
+                    prosac_confidence: Some(confidence.clone()),
+                    ..Default::default()
+                };
+                est = magsac::estimate(kind, &x0, &x1, geom.intrinsics.as_ref().map(|(a, b)| (a, b)), &cfg)?;
+            }
+        }
+        let geometry_s = t.elapsed().as_secs_f64();
+        let k = pairs.len();
+        Ok(PairResult {
+            image0: names.0.to_string(),
+            image1: names.1.to_string(),
+            image_size0: f0.original_size,
+            image_size1: f1.original_size,
+            keypoints0: kp0,
+            keypoints1: kp1,
+            matches: pairs.iter().map(|&(i, j)| [i, j]).collect(),
+            confidence,
+            inliers: est.as_ref().map_or_else(|| vec![false; k], |e| e.inliers.clone()),
+            num_matches: k,
+            geometry: geometry_name(geom.kind).to_string(),
+            found: est.is_some(),
+            model: est.as_ref().map(|e| e.model),
+            r: est.as_ref().and_then(|e| e.pose.map(|p| p.0)),
+            t: est.as_ref().and_then(|e| e.pose.map(|p| p.1)),
+            num_inliers: est.as_ref().map_or(0, |e| e.num_inliers),
+            score: est.as_ref().map(|e| e.score),
+            settings: serde_json::Value::Null,
+            seconds: Seconds { match_: match_s, geometry: geometry_s, ..Default::default() },
+        })
+    }
+
+    /// The extraction, matcher and geometry settings that `openglue match` records in its output.
+    pub fn settings_json(&self, extract: &ExtractSettings, geom: &GeometrySettings) -> serde_json::Value {
+        serde_json::json!({
+            "extract": extract.to_json(),
+            "weights": self.name,
+            "weights_fnv1a64": format!("{:016x}", self.weights_fnv1a64),
+            "match_threshold": self.model.config.match_threshold,
+            "geometry": geometry_name(geom.kind),
+            "threshold": geom.threshold,
+            "seed": geom.seed,
+            "K0": geom.intrinsics.map(|k| k.0),
+            "K1": geom.intrinsics.map(|k| k.1),
+        })
+    }
+}
+
+/// FNV-1a, 64 bits: stable names for caches and outputs (not cryptographic).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}

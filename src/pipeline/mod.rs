@@ -1,0 +1,26 @@
+//! The whole job, as the `openglue` command runs it: image → features → matches → verified
+//! geometry, and batches of pairs with the paper's metrics.
+//!
+//! - [`Extractor`] owns each feature flavour's input conventions (OpenCV's 8-bit grey for
+//!   `sift-opencv`, grey / 255 for `sift-kornia`, NMS rounding, resize and rotation) and returns
+//!   [`ImageFeatures`], which map keypoints back to original-image pixels;
+//! - [`Matcher`] loads a model (the embedded default, or weights in memory), checks that it fits
+//!   the features, and [`Matcher::match_and_verify`] returns a [`PairResult`], the record
+//!   `openglue match` writes as JSON;
+//! - [`pairs`] parses pairs files and [`evaluation`] computes the metrics `match-pairs` reports.
+//!
+//! The binary adds only argument parsing, file I/O, atomic writes, the feature cache, resume,
+//! the progress bar and the picture.
+
+pub mod evaluation;
+mod extractor;
+mod matching;
+pub mod pairs;
+
+pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures};
+#[cfg(feature = "default-model")]
+pub use matching::DEFAULT_MODEL;
+pub use matching::{
+    fnv1a64, geometry_name, parse_geometry, parse_intrinsics, GeometrySettings, Matcher, PairResult, Seconds,
+    DEFAULT_MODEL_NAME,
+};

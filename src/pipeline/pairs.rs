@@ -1,0 +1,114 @@
+//! Pairs files: the image pairs of a batch, optionally with ground truth.
+//!
+//! One pair per line, paths relative to an image directory, tokens separated by white space; blank
+//! lines and lines starting with `#` are ignored. Either
+//! - `path_A path_B`, or
+//! - the MegaDepth / SuperGlue format `path_A path_B rot_A rot_B K_A[9] K_B[9] T_AB[16]` (38
+//!   tokens; further tokens, such as OpenGlue's trailing overlap score, are ignored). `K` are the
+//!   row-major 3×3 intrinsics of the original images; `T_AB` the row-major 4×4 relative pose,
+//!   `X_B = R X_A + t` with `R = T[:3, :3]`, `t = T[:3, 3]` (OpenGlue `parse_pairs_line`); `rot`
+//!   are EXIF-style counter-clockwise quarter turns (0–3) applied to the image before extraction,
+//!   as SuperGlue's `match_pairs.py` does (OpenGlue's loader ignores them; its pairs have 0).
+//!   Keypoints are reported in the original (unrotated) image, so K and T_AB are used unchanged.
+//!
+//! Any other token count, a non-number, a rotation outside 0–3 or a singular K is an error naming
+//! the line.
+
+use crate::core::error::{Error, Result};
+use crate::geometry::linalg::{self, Mat3};
+
+/// Ground truth of a MegaDepth-format line.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GroundTruth {
+    /// Counter-clockwise quarter turns (0–3) applied to image A before extraction.
+    pub rot0: u8,
+    /// Likewise for image B.
+    pub rot1: u8,
+    /// Intrinsics of original image A.
+    pub k0: Mat3,
+    /// Intrinsics of original image B.
+    pub k1: Mat3,
+    /// Relative rotation, `X_B = R X_A + t`.
+    pub r: Mat3,
+    /// Relative translation (the scene's scale).
+    pub t: [f64; 3],
+}
+
+/// One line of a pairs file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pair {
+    /// 1-based line number.
+    pub line: usize,
+    /// Path of image A, relative to the image directory.
+    pub image0: String,
+    /// Path of image B.
+    pub image1: String,
+    /// Intrinsics, pose and rotations of a MegaDepth-format line.
+    pub gt: Option<GroundTruth>,
+}
+
+impl Pair {
+    /// The rotations `(rot_A, rot_B)` to apply before extraction (`(0, 0)` without ground truth).
+    pub fn rotations(&self) -> (u8, u8) {
+        self.gt.as_ref().map_or((0, 0), |g| (g.rot0, g.rot1))
+    }
+}
+
+/// Parses a pairs file (see the module docs); `src` names it in errors, which give the line.
+pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
+    let mut pairs = Vec::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let bad = |why: String| Error::format(src, format!("line {}: {why}", i + 1));
+        let tok: Vec<&str> = line.split_whitespace().collect();
+        let gt = match tok.len() {
+            2 => None,
+            n if n >= 38 => {
+                let num = |k: usize| -> Result<f64> {
+                    tok[k]
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|v| v.is_finite())
+                        .ok_or_else(|| bad(format!("token {} is '{}', expected a finite number", k + 1, tok[k])))
+                };
+                let rot = |k: usize| -> Result<u8> {
+                    match tok[k].parse::<i64>() {
+                        Ok(v) if (0..=3).contains(&v) => Ok(v as u8),
+                        _ => Err(bad(format!(
+                            "token {} (rotation of image {}) is '{}', expected 0, 1, 2 or 3 quarter turns",
+                            k + 1,
+                            k - 2,
+                            tok[k]
+                        ))),
+                    }
+                };
+                let mut v = [0.0; 34];
+                for (j, x) in v.iter_mut().enumerate() {
+                    *x = num(4 + j)?;
+                }
+                let k0 = linalg::from_row_major(&v[0..9]);
+                let k1 = linalg::from_row_major(&v[9..18]);
+                for (name, k) in [("K_A", &k0), ("K_B", &k1)] {
+                    if linalg::inverse(k).is_none() || k[0][0] == 0.0 || k[1][1] == 0.0 {
+                        return Err(bad(format!("{name} {k:?} is singular (or has a zero focal length)")));
+                    }
+                }
+                let m = &v[18..34];
+                let r = [[m[0], m[1], m[2]], [m[4], m[5], m[6]], [m[8], m[9], m[10]]];
+                let t = [m[3], m[7], m[11]];
+                Some(GroundTruth { rot0: rot(2)?, rot1: rot(3)?, k0, k1, r, t })
+            }
+            n => {
+                return Err(bad(format!(
+                    "{n} tokens, expected 2 (path_A path_B) or at least 38 (path_A path_B rot_A rot_B K_A[9] K_B[9] \
+                     T_AB[16], MegaDepth format)"
+                )))
+            }
+        };
+        pairs.push(Pair { line: i + 1, image0: tok[0].into(), image1: tok[1].into(), gt });
+    }
+    Ok(pairs)
+}
