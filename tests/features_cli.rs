@@ -4,9 +4,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use openglue::core::image::resize_bilinear;
 use openglue::features::sift::{sift_opencv, SiftOpencvConfig};
 use openglue::features::Features;
-use openglue::io::image::{decode_gray_opencv, resize_bilinear};
+use openglue::io::image::decode_gray_opencv;
 use openglue::GrayImage;
 
 fn bin() -> Command {
