@@ -2,9 +2,10 @@
 //! against the upstream OpenGlue modules): every attention kind, side-info method, residual and
 //! offset setting, 1/2/4 heads, unequal, empty and single-keypoint sets.
 //!
-//! Each case asserts: the f32 log assignment within 1e-4 of PyTorch's f32 run, the f64 one within
-//! 1e-9 of PyTorch's f64 run, identical matches, and the config recovered from the weights' shapes.
-//! The f32 rounding error (Rust f32 vs PyTorch f64) is printed per case.
+//! Each case is its own test and asserts: the f32 log assignment within 1e-4 of PyTorch's f32 run,
+//! the f64 one within 1e-9 of PyTorch's f64 run, identical matches, and the config recovered from
+//! the weights' shapes. The f32 rounding error (Rust f32 vs PyTorch f64) is printed per case.
+//! Per-layer goldens, which locate a difference, are in tests/matcher_layers_golden.rs.
 
 use std::path::{Path, PathBuf};
 
@@ -32,16 +33,17 @@ fn cases() -> Vec<Case> {
         .collect();
     dirs.push(fixtures().join("weights/lightning_case"));
     dirs.sort();
-    dirs.into_iter()
-        .map(|dir| Case {
-            name: dir.file_name().unwrap().to_string_lossy().into_owned(),
-            json: serde_json::from_slice(&std::fs::read(dir.join("case.json")).unwrap()).unwrap(),
-            dir,
-        })
-        .collect()
+    dirs.into_iter().map(Case::load).collect()
 }
 
 impl Case {
+    fn load(dir: PathBuf) -> Case {
+        Case {
+            name: dir.file_name().unwrap().to_string_lossy().into_owned(),
+            json: serde_json::from_slice(&std::fs::read(dir.join("case.json")).unwrap()).unwrap(),
+            dir,
+        }
+    }
     fn hints(&self) -> ConfigHints {
         let j = &self.json;
         ConfigHints {
@@ -107,57 +109,106 @@ fn fixture_set_is_complete() {
     }
 }
 
-#[test]
-fn matcher_reproduces_pytorch_on_every_fixture() {
-    let mut report = Vec::new();
-    for case in cases() {
-        let f0 = case.features(0);
-        let f1 = case.features(1);
-        let exp = case.expected();
+/// The asserts of one case; its report line is printed (`--nocapture`).
+fn check_case(case: &Case) {
+    let f0 = case.features(0);
+    let f1 = case.features(1);
+    let exp = case.expected();
 
-        let m32 = case.model::<f32>();
-        let cfg = &m32.config;
-        let j = &case.json;
-        assert_eq!(cfg.descriptor_dim as u64, j["descriptor_dim"].as_u64().unwrap(), "{}", case.name);
-        assert_eq!(cfg.num_stages as u64, j["num_stages"].as_u64().unwrap(), "{}", case.name);
-        assert_eq!(cfg.residual, j["residual"].as_bool().unwrap(), "{}", case.name);
-        assert_eq!(cfg.side_info, SideInfoMethod::from_name(j["side_info_method"].as_str().unwrap()).unwrap());
-        let hidden: Vec<usize> =
-            j["encoder_hidden"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
-        assert_eq!(cfg.encoder_hidden, hidden, "{}", case.name);
+    let m32 = case.model::<f32>();
+    let cfg = &m32.config;
+    let j = &case.json;
+    assert_eq!(cfg.descriptor_dim as u64, j["descriptor_dim"].as_u64().unwrap(), "{}", case.name);
+    assert_eq!(cfg.num_stages as u64, j["num_stages"].as_u64().unwrap(), "{}", case.name);
+    assert_eq!(cfg.residual, j["residual"].as_bool().unwrap(), "{}", case.name);
+    assert_eq!(cfg.side_info, SideInfoMethod::from_name(j["side_info_method"].as_str().unwrap()).unwrap());
+    let hidden: Vec<usize> =
+        j["encoder_hidden"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    assert_eq!(cfg.encoder_hidden, hidden, "{}", case.name);
 
-        let out32 = m32.match_features(&f0, &f1).unwrap_or_else(|e| panic!("{}: {e}", case.name));
-        let want32 = &exp["log_assignment"];
-        assert_eq!(out32.log_assignment.shape(), want32.shape.as_slice(), "{}", case.name);
-        let err32 = max_abs_diff(out32.log_assignment.iter().map(|&v| v as f64), &want32.data);
-        assert!(err32 <= 1e-4, "{}: f32 log assignment differs from PyTorch by {err32}", case.name);
+    let out32 = m32.match_features(&f0, &f1).unwrap_or_else(|e| panic!("{}: {e}", case.name));
+    let want32 = &exp["log_assignment"];
+    assert_eq!(out32.log_assignment.shape(), want32.shape.as_slice(), "{}", case.name);
+    let err32 = max_abs_diff(out32.log_assignment.iter().map(|&v| v as f64), &want32.data);
+    assert!(err32 <= 1e-4, "{}: f32 log assignment differs from PyTorch by {err32}", case.name);
 
-        let m64 = case.model::<f64>();
-        let out64 = m64.match_features(&f0, &f1).unwrap();
-        let want64 = &exp["log_assignment_f64"];
-        let err64 = max_abs_diff(out64.log_assignment.iter().copied(), &want64.data);
-        assert!(err64 <= 1e-9, "{}: f64 log assignment differs from PyTorch by {err64}", case.name);
-        let f32_rounding = max_abs_diff(out32.log_assignment.iter().map(|&v| v as f64), &want64.data);
+    let m64 = case.model::<f64>();
+    let out64 = m64.match_features(&f0, &f1).unwrap();
+    let want64 = &exp["log_assignment_f64"];
+    let err64 = max_abs_diff(out64.log_assignment.iter().copied(), &want64.data);
+    assert!(err64 <= 1e-9, "{}: f64 log assignment differs from PyTorch by {err64}", case.name);
+    let f32_rounding = max_abs_diff(out32.log_assignment.iter().map(|&v| v as f64), &want64.data);
 
-        let m = &out32.matches;
-        let want_m0: Vec<i64> = exp["matches0"].data.iter().map(|&v| v as i64).collect();
-        let want_m1: Vec<i64> = exp["matches1"].data.iter().map(|&v| v as i64).collect();
-        assert_eq!(m.matches0, want_m0, "{}: matches0", case.name);
-        assert_eq!(m.matches1, want_m1, "{}: matches1", case.name);
-        let es0 = max_abs_diff(m.matching_scores0.iter().copied(), &exp["matching_scores0"].data);
-        let es1 = max_abs_diff(m.matching_scores1.iter().copied(), &exp["matching_scores1"].data);
-        assert!(es0 <= 1e-5 && es1 <= 1e-5, "{}: matching scores differ by {es0}, {es1}", case.name);
-        let nm = m.matches0.iter().filter(|&&v| v >= 0).count();
-        if let Some(k) = j["num_matches_f32"].as_u64() {
-            assert_eq!(nm as u64, k, "{}", case.name);
-        }
-        report.push(format!(
-            "{:<42} M={:<4} N={:<4} matches={:<4} |Δf32|={err32:.2e} |Δf64|={err64:.2e} f32-vs-f64={f32_rounding:.2e}",
-            case.name,
-            f0.len(),
-            f1.len(),
-            nm
-        ));
+    let m = &out32.matches;
+    let want_m0: Vec<i64> = exp["matches0"].data.iter().map(|&v| v as i64).collect();
+    let want_m1: Vec<i64> = exp["matches1"].data.iter().map(|&v| v as i64).collect();
+    assert_eq!(m.matches0, want_m0, "{}: matches0", case.name);
+    assert_eq!(m.matches1, want_m1, "{}: matches1", case.name);
+    let es0 = max_abs_diff(m.matching_scores0.iter().copied(), &exp["matching_scores0"].data);
+    let es1 = max_abs_diff(m.matching_scores1.iter().copied(), &exp["matching_scores1"].data);
+    assert!(es0 <= 1e-5 && es1 <= 1e-5, "{}: matching scores differ by {es0}, {es1}", case.name);
+    let nm = m.matches0.iter().filter(|&&v| v >= 0).count();
+    if let Some(k) = j["num_matches_f32"].as_u64() {
+        assert_eq!(nm as u64, k, "{}", case.name);
     }
-    eprintln!("{}", report.join("\n"));
+    eprintln!(
+        "{:<42} M={:<4} N={:<4} matches={:<4} |Δf32|={err32:.2e} |Δf64|={err64:.2e} f32-vs-f64={f32_rounding:.2e}",
+        case.name,
+        f0.len(),
+        f1.len(),
+        nm
+    );
+}
+
+/// One `#[test]` per folder of fixtures/matcher, so that one failing case does not hide the
+/// others; [`MATCHER_CASES`] lets [`every_case_directory_has_a_test`] catch a folder left out.
+macro_rules! matcher_goldens {
+    ($($case:ident),* $(,)?) => {
+        const MATCHER_CASES: &[&str] = &[$(stringify!($case)),*];
+        mod case {
+            $(
+                #[test]
+                fn $case() {
+                    super::check_case(&super::Case::load(super::fixtures().join("matcher").join(stringify!($case))));
+                }
+            )*
+        }
+    };
+}
+
+matcher_goldens! {
+    empty_m0_n0,
+    empty_m0_n5,
+    empty_m4_n0,
+    favor_relu_h1_rotation,
+    favor_relu_h4_perhead_scale_rotation,
+    favor_softmax_h1_affine,
+    favor_softmax_h2_perhead_scale,
+    linear_h2_offset_scale,
+    linear_h4_residual_rotation_logresp,
+    paper_d128_h4_scale_rotation,
+    single_m1_n1,
+    single_m1_n20,
+    softmax_h1_none_logresp_3stages,
+    softmax_h2_offset_residual_scale,
+    softmax_h2_residual_scale_rotation,
+    softmax_h4_offset_affine,
+}
+
+/// The model loaded from the Lightning checkpoint (fixtures/weights/lightning_case).
+#[test]
+fn lightning_case() {
+    check_case(&Case::load(fixtures().join("weights/lightning_case")));
+}
+
+#[test]
+fn every_case_directory_has_a_test() {
+    let mut on_disk: Vec<String> = std::fs::read_dir(fixtures().join("matcher"))
+        .expect("fixtures/matcher exists")
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    on_disk.sort();
+    let mut listed: Vec<String> = MATCHER_CASES.iter().map(|s| s.to_string()).collect();
+    listed.sort();
+    assert_eq!(on_disk, listed, "fixtures/matcher folders vs the matcher_goldens! list");
 }
