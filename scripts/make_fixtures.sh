@@ -16,6 +16,7 @@ if [ -n "${OPENGLUE_SRC:-}" ]; then
 fi
 "$PY" scripts/make_torch_io_fixtures.py
 "$PY" scripts/make_matcher_fixtures.py "${cross[@]}"
+"$PY" scripts/make_matcher_layer_fixtures.py
 "$PY" scripts/make_sift_fixtures.py
 "$PY" scripts/make_sift_kornia_fixtures.py
 "$PY" scripts/make_geometry_fixtures.py

@@ -161,7 +161,7 @@ impl<T: Real> OpenGlue<T> {
     }
 
     /// `linear_proj`, then the residual mix with the local descriptors.
-    fn project(&self, g: &Array2<T>, local: &Array2<T>) -> Array2<T> {
+    pub fn project(&self, g: &Array2<T>, local: &Array2<T>) -> Array2<T> {
         let mut out = self.linear_proj.forward(g.view());
         if let Some(alpha) = &self.mix_alpha {
             for (c, (mut row, lrow)) in out.rows_mut().into_iter().zip(local.rows()).enumerate() {
@@ -177,7 +177,7 @@ impl<T: Real> OpenGlue<T> {
 }
 
 /// `scale · g0ᵀ g1` for `g0 (D, M)`, `g1 (D, N)`: `(M, N)`, in column blocks.
-fn scaled_dot_products<T: Real>(g0: &Array2<T>, g1: &Array2<T>, scale: T) -> Array2<T> {
+pub fn scaled_dot_products<T: Real>(g0: &Array2<T>, g1: &Array2<T>, scale: T) -> Array2<T> {
     let (d, m) = g0.dim();
     let n = g1.ncols();
     let mut s = Array2::<T>::zeros((m, n));
