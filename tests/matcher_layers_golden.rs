@@ -20,14 +20,14 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use ndarray::{s, Array2, ArrayView2};
+use openglue::core::{StateDict, Tensor};
 use openglue::features::laf::push_side_info;
 use openglue::features::Features;
+use openglue::io::safetensors::read_safetensors;
 use openglue::nn::attention::{Attention, AttentionKind};
 use openglue::nn::matcher::scaled_dot_products;
 use openglue::nn::sinkhorn::{log_optimal_transport, log_optimal_transport_log_domain};
-use openglue::nn::weights::{StateDict, Tensor};
 use openglue::nn::{MatcherConfig, OpenGlue};
-use openglue::safetensors_io::read_safetensors;
 use openglue::Real;
 use serde_json::Value;
 
