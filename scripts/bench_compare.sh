@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # Matcher forward pass, openglue-rs vs the OpenGlue PyTorch code, side by side on this machine.
 #
-#   OPENGLUE_SRC=/tmp/openglue-src scripts/bench_compare.sh [PYTHON]
+#   OPENGLUE_SRC=$OPENGLUE_SRC scripts/bench_compare.sh [PYTHON]
 #
 # Runs the Rust benchmark (benches/matcher.rs) and scripts/bench_pytorch.py (2 threads each),
 # alternating configurations so that both see the same machine load, then prints the ratios and
 # each one's share of this machine's numpy sgemm rate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${1:-/tmp/refenv/bin/python}
+PY=${1:-${REFENV:?pass PYTHON or set REFENV to the reference venv}/bin/python}
 src=()
 [ -n "${OPENGLUE_SRC:-}" ] && src=(--openglue-src "$OPENGLUE_SRC")
 out=$(mktemp)

@@ -14,7 +14,7 @@ the process (`estimate_ms`, no parsing or I/O), like the Python timings of cv2/P
 the interpreter's start but include the Python↔C++ conversion); "openglue-rs process" spawns the
 binary per scene and its time is the binary's wall time (process start, CSV/JSON I/O included).
 
-Usage: /tmp/refenv/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0 | --seeds 0-7]
+Usage: $REFENV/bin/python scripts/bench_geometry.py [--scenes 100] [--seed 0 | --seeds 0-7]
        [--baseline LO,HI] [--bin target/release/openglue] [--rust-only] [--no-process] [--reps N]
        (--reps N: every method runs N times, interleaved, and each scene's time is its fastest run —
        less sensitive to a shared machine; the errors are those of the first run)

@@ -15,7 +15,7 @@ Input: fixtures/match/motorcycle_{left,right}.jpg (Middlebury 2014 via scikit-im
   matches (threshold 1 px / mean focal, as OpenGlue's evaluation) + cv2.recoverPose. Timed in
   process, after imports and model loading (which the Rust time includes), median of N runs.
 
-Usage: cargo build --release && /tmp/refenv/bin/python scripts/bench_match.py [--runs 5]
+Usage: cargo build --release && $REFENV/bin/python scripts/bench_match.py [--runs 5]
        [--baseline-binary OLD/openglue]   (another build, its runs interleaved with this one's: before/after)
 """
 import argparse

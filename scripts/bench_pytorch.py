@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch peer benchmark for the OpenGlue matcher forward pass (CPU, 2 threads).
 
-    /tmp/refenv/bin/python scripts/bench_pytorch.py --openglue-src /tmp/openglue-src
+    $REFENV/bin/python scripts/bench_pytorch.py --openglue-src $OPENGLUE_SRC
 
 Times the UPSTREAM OpenGlue ``models.superglue.superglue.SuperGlue`` module (imported from
 --openglue-src).  Without that checkout the independent reference in openglue_reference.py is

@@ -8,7 +8,7 @@ RootSIFT. The Rust time is the whole `openglue extract` process (PNG decoding, e
 the features file). Median of 7 interleaved runs after a warm-up, for 1 and 2 threads
 (cv2.setNumThreads / RAYON_NUM_THREADS); the ratios are to cv2's detectAndCompute + OpenGlue's post-processing.
 
-Usage: cargo build --release && /tmp/refenv/bin/python scripts/bench_sift.py
+Usage: cargo build --release && $REFENV/bin/python scripts/bench_sift.py
 """
 import os
 import subprocess

@@ -8,7 +8,7 @@ grey / 255 tensor, torch.set_num_threads(2), under no_grad. The Rust time is the
 extract` process (PNG decoding, extraction, writing the features file) with RAYON_NUM_THREADS=2.
 Median of 5 runs after a warm-up, both in the same run of this script.
 
-Usage: cargo build --release && /tmp/refenv/bin/python scripts/bench_sift_kornia.py
+Usage: cargo build --release && $REFENV/bin/python scripts/bench_sift_kornia.py
 """
 import os
 import subprocess

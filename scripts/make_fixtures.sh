@@ -3,13 +3,13 @@
 #
 #   scripts/make_fixtures.sh [PYTHON]
 #
-# PYTHON defaults to /tmp/refenv/bin/python, a venv made from scripts/requirements.txt:
-#   python3 -m venv /tmp/refenv && /tmp/refenv/bin/pip install -r scripts/requirements.txt
+# PYTHON defaults to $REFENV/bin/python, a venv made from scripts/requirements.txt:
+#   python3 -m venv $REFENV && $REFENV/bin/pip install -r scripts/requirements.txt
 # Set OPENGLUE_SRC to an extracted ucuapps/OpenGlue checkout to cross-check the PyTorch reference
 # against the upstream modules while the fixtures are written (recommended).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${1:-/tmp/refenv/bin/python}
+PY=${1:-${REFENV:?pass PYTHON or set REFENV to the reference venv}/bin/python}
 cross=()
 if [ -n "${OPENGLUE_SRC:-}" ]; then
   cross=(--openglue-src "$OPENGLUE_SRC")

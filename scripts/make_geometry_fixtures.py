@@ -6,7 +6,7 @@ symmetrical_epipolar_distance and sampson_epipolar_distance (squared and not),
 essential_from_fundamental and fundamental_from_essential, plus pose AUC / mAA references
 computed here with SuperGlue's pose_auc formula (numpy). Regenerates byte-identically.
 
-Usage: /tmp/refenv/bin/python scripts/make_geometry_fixtures.py
+Usage: $REFENV/bin/python scripts/make_geometry_fixtures.py
 """
 import json
 import os

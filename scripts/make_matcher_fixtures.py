@@ -3,10 +3,10 @@
 
 Usage (reference environment, see scripts/requirements.txt):
 
-    /tmp/refenv/bin/python scripts/make_matcher_fixtures.py --openglue-src /tmp/openglue-src
+    $REFENV/bin/python scripts/make_matcher_fixtures.py --openglue-src $OPENGLUE_SRC
 
 ``--openglue-src`` (optional) points at an extracted OpenGlue checkout
-(``git -C <mirror> archive HEAD | tar -x -C /tmp/openglue-src``); when given, every case is re-run
+(``git -C <mirror> archive HEAD | tar -x -C $OPENGLUE_SRC``); when given, every case is re-run
 through upstream's own code (SuperGlue module, LAF converter, prepare_features_output and the
 OpenGlueMatcher match extraction of inference.py) and the deltas are printed and asserted.
 

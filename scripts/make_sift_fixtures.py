@@ -10,7 +10,7 @@ the top 2048 by response (stable). Tensors: pt (N,2) f32, size (N,) f32, angle (
 response (N,) f32, descriptors (N,128) u8 (raw OpenCV values; RootSIFT is applied by the test),
 counts (2,) i64 = [cv2's keypoints before NMS, after NMS].
 
-Usage: /tmp/refenv/bin/python scripts/make_sift_fixtures.py   (byte-identical on rerun)
+Usage: $REFENV/bin/python scripts/make_sift_fixtures.py   (byte-identical on rerun)
 """
 from pathlib import Path
 

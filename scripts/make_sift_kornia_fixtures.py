@@ -12,7 +12,7 @@ rootsift) on kornia 0.9.2, i.e.
 with OpenGlue's `Features.forward` (detector, `run_nms`, descriptor). OpenGlue passes the refiner as
 `nms_module=`, the keyword of older kornia; kornia 0.9.2 calls it `subpix_module`. `run_nms` is taken
 from the upstream source (models/features/base.py of an extracted OpenGlue checkout, $OPENGLUE_SRC,
-default /tmp/openglue-src).
+default: openglue-src in the temporary directory).
 
 The input is what OpenGlue's datasets feed it: cv2.imread + COLOR_BGR2GRAY (8-bit), then / 255. in
 float64, cast to float32. Images (fixtures/sift/): `camera` 512x512 and `coffee` 600x400 (already
@@ -31,10 +31,11 @@ Per image, fixtures/sift/<name>_kornia.safetensors holds (CPU, float32, 1 thread
 - kernels: `pyr_kernels` (6, 25) (init blur then the 5 level-to-level kernels, zero-padded, with
   `pyr_kernel_sizes`), `ang_smooth` (5,), `ori_weighting` (19, 19), `sift_gk` (41, 41), `sift_pk`.
 
-Usage: /tmp/refenv/bin/python scripts/make_sift_kornia_fixtures.py   (byte-identical on rerun)
+Usage: $REFENV/bin/python scripts/make_sift_kornia_fixtures.py   (byte-identical on rerun)
 """
 import importlib.util
 import os
+import tempfile
 import sys
 import types
 from pathlib import Path
@@ -53,7 +54,7 @@ from safetensors.numpy import save_file
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "fixtures" / "sift"
-OPENGLUE_SRC = Path(os.environ.get("OPENGLUE_SRC", "/tmp/openglue-src"))
+OPENGLUE_SRC = Path(os.environ.get("OPENGLUE_SRC", os.path.join(tempfile.gettempdir(), "openglue-src")))
 MAX_KEYPOINTS = 2048
 NMS_DIAMETER = 9
 

@@ -3,7 +3,7 @@
 
 Run with the reference environment (torch 2.15, pytorch-lightning 2.6.6, omegaconf 2.4):
 
-    /tmp/refenv/bin/python scripts/make_torch_io_fixtures.py
+    $REFENV/bin/python scripts/make_torch_io_fixtures.py
 
 Writes into fixtures/weights/torch_io/:
   * <name>.pth / <name>.ckpt  files written by torch.save (or by a Lightning Trainer), and

@@ -1,8 +1,8 @@
 """Average the weights of several training checkpoints (stochastic weight averaging, Izmailov et al. 2018) into one
 checkpoint that ``export.py`` exports like any other.
 
-    python scripts/train/average.py --out /work/cache/swa12 /work/cache/run11/snap_*.pt /work/cache/run12/snap_*.pt
-    python scripts/train/export.py --run /work/cache/swa12 --match-threshold 0.65 --output W.safetensors
+    python scripts/train/average.py --out $WORK/swa12 $WORK/run11/snap_*.pt $WORK/run12/snap_*.pt
+    python scripts/train/export.py --run $WORK/swa12 --match-threshold 0.65 --output W.safetensors
 
 Every floating-point tensor of the state dicts (weights, biases, BatchNorm running means and variances) is the
 uniform mean over the checkpoints, accumulated in float64 and stored as float32; integer tensors (BatchNorm's
@@ -17,7 +17,7 @@ are instead re-estimated for the averaged weights, as SWA's recipe does: every B
 is reset and accumulated as an equal-weight average (``momentum=None``) over ``--bn-batches`` forward passes in
 training mode, without gradients, on batches of ``train.py``'s shards (the same batch size, keypoint selection and
 pair sampling as training, a fixed seed). Measured on the shipped average of run11's 21 snapshots (100 batches of 4
-pairs at 1024 keypoints from /work/cache/train11, 19 min on the 2 shared cores): the re-estimated means differ from
+pairs at 1024 keypoints from $WORK/train11, 19 min on the 2 shared cores): the re-estimated means differ from
 the averaged ones by a median 0.002 of their channel's standard deviation and the variances by about 1% (median
 ratio 0.99-1.00 per layer), so for these snapshots averaging the statistics is as good as re-estimating them.
 

@@ -1,7 +1,7 @@
 """Held-out matching quality of an OpenGlue model vs SMNN, the paper's SIFT baseline.
 
     python scripts/train/eval_quality.py --binary target/release/openglue --weights fixtures/models/default.safetensors \
-        --work /tmp/og-eval --pairs-per-photo 20 --out quality.json
+        --work $WORK/og-eval --pairs-per-photo 20 --out quality.json
 
 Held-out data (never trained on; see photos.HELD_OUT):
   * homography pairs: astronaut, coffee, chelsea, ``--pairs-per-photo`` each at 640x480, built by
@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import tempfile
 import subprocess
 import sys
 
@@ -190,7 +191,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--binary", default="target/release/openglue")
     ap.add_argument("--weights", default="fixtures/models/default.safetensors")
-    ap.add_argument("--work", default="/tmp/og-eval")
+    ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "og-eval"))
     ap.add_argument("--pairs-per-photo", type=int, default=20)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--px", type=float, default=3.0)

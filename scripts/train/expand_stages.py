@@ -1,7 +1,7 @@
 """Deepen a trained model by appending GNN stages that start as the identity.
 
     python scripts/train/expand_stages.py --weights fixtures/models/default.safetensors --stages 9 \
-        --output /work/cache/w9init.safetensors
+        --output $WORK/w9init.safetensors
 
 Each appended stage (a self layer and a cross layer) copies the attention projections, first conv and BatchNorm
 of the model's last stage of the same kind, and gets a zero last conv (``fc.3``): its residual update

@@ -1,6 +1,6 @@
 """Export a training checkpoint as the shipped model: state dict -> .pth -> `openglue convert` -> safetensors.
 
-    python scripts/train/export.py --run /work/cache/run1 --binary target/release/openglue \
+    python scripts/train/export.py --run $WORK/run1 --binary target/release/openglue \
         --output fixtures/models/default.safetensors
 
 Also writes ``<output stem>.loss.csv`` (the run's loss curve up to the exported checkpoint's step, one row per step; a run warm-started

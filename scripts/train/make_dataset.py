@@ -2,9 +2,9 @@
 extracted by this project's own Rust binary (``openglue extract --features sift-opencv``), so training sees
 exactly the features inference sees.
 
-    python scripts/train/make_dataset.py --binary target/release/openglue --out /work/cache/train --pairs 4000 \
+    python scripts/train/make_dataset.py --binary target/release/openglue --out $WORK/train --pairs 4000 \
         --photos base
-    python scripts/train/make_dataset.py --binary target/release/openglue --out /work/cache/train --pairs 7000
+    python scripts/train/make_dataset.py --binary target/release/openglue --out $WORK/train --pairs 7000
 
 (the second adds shards 40-69 drawn from the extended photo set; together they are the shipped model's data).
 

@@ -1,6 +1,6 @@
 """Inference-side settings of a trained model, measured on validation pairs: are the shipped ones the best?
 
-    python scripts/train/sweep_inference.py --weights fixtures/models/default.safetensors --work /tmp/og-sweep \
+    python scripts/train/sweep_inference.py --weights fixtures/models/default.safetensors --work $WORK/og-sweep \
         --photos unseen --seed 99 --pairs-per-photo 2
 
 Everything after the network can be changed without training: the Sinkhorn iteration count and regularisation
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import sys
 import time
 
@@ -75,7 +76,7 @@ def main():
     ap.add_argument("--binary", default="target/release/openglue")
     ap.add_argument("--weights", default="fixtures/models/default.safetensors")
     ap.add_argument("--stages", type=int, default=6)
-    ap.add_argument("--work", default="/tmp/og-sweep")
+    ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "og-sweep"))
     ap.add_argument("--photos", choices=("unseen", "train"), default="unseen")
     ap.add_argument("--photo-set", choices=photos.PHOTO_SETS, default="extended")
     ap.add_argument("--seed", type=int, default=99)

@@ -1,6 +1,6 @@
 """Train the default OpenGlue model by homography self-supervision on cached Rust-extracted SIFT features.
 
-    python scripts/train/train.py --data /work/cache/train --run /work/cache/run1 --steps 20000
+    python scripts/train/train.py --data $WORK/train --run $WORK/run1 --steps 20000
 
 Model: scripts/openglue_reference.py (state-dict keys identical to upstream OpenGlue), D = 128, 4 heads, softmax
 attention, ``--stages`` self+cross stages, residual mix, scale_rotation side info, 20 Sinkhorn iterations.
