@@ -1,17 +1,38 @@
-//! The scalar types the matcher runs in (`f32`, `f64`) and their hot kernels: matrix products and
-//! the exponential.
+//! The scalar types the matcher runs in (`f32`, `f64`) and their hot kernels: matrix products, dot
+//! products, the exponential and the log-sum-exps of optimal transport.
 //!
 //! `f32` is what PyTorch computes in; `f64` runs the identical sequence of operations so that an
 //! auditor can measure the f32 rounding error of every output.
 //!
+//! # The f32 exponential and the instruction set
 //! The f32 exponential is a polynomial (Cody–Waite range reduction, degree-6 minimax polynomial on
-//! `[-ln2/2, ln2/2]`, max error about 2 ulp) written so that LLVM vectorises it. It only ever uses
-//! separate multiplies and adds (Rust never contracts them into FMAs), so the SSE2, AVX2 and AVX-512
-//! code paths produce bit-identical results. The f64 exponential is `f64::exp`.
+//! `[-ln2/2, ln2/2]`, within 3 ulp of libm's `expf` in either form below; a unit test checks both)
+//! written so that LLVM vectorises it. It is evaluated in two forms:
+//! - [`exp_f32`] uses separate multiplies and adds (Rust never contracts them into FMAs), so it
+//!   gives the same bits on every CPU and at every level of [`crate::core::simd`]; the SIFT sample
+//!   loops use it.
+//! - The f32 [`Real::exp_shifted_sum`], [`Real::logsumexp_plus`] and [`Real::logsumexp_cols_plus`]
+//!   (the generic softmax-attention path and Sinkhorn) turn each of its multiply-adds into one
+//!   fused multiply-add where the SIMD level has FMA (`Avx2Fma`, `Avx512`), and keep the separate
+//!   operations elsewhere (`Baseline` or `Avx2` without FMA, so also under `OPENGLUE_SIMD=baseline`,
+//!   and on every other architecture and WASM). The fused form is faster and rounds once instead of
+//!   twice, so the two forms differ in the last bits and f32 results built on these functions depend
+//!   on the level. The AVX2+FMA and AVX-512 builds run the same fused operations over the same 16
+//!   fixed lanes and agree bit for bit. At any one level the overrides give the same bits as the
+//!   trait's reference sequences.
+//!
+//! The other f32 kernels do not depend on the level: [`Real::max_of`] only compares and selects,
+//! and [`Real::dot`] and [`Real::axpy`] are multiversioned loops without FMAs, summed over 16 partial
+//! sums in a fixed order. [`Real::gemm`] is `matrixmultiply`'s, which picks its own kernels (FMA
+//! where the CPU has it) from its own CPU detection, not from the SIMD level or `OPENGLUE_SIMD`.
+//! The f64 kernels (`f64::exp`, plain loops) are compiled once for the baseline, so f64 results do
+//! not depend on the level at all.
 
 use std::fmt::{Debug, Display};
 
 use num_traits::Float;
+
+use crate::core::simd::{self, Level};
 
 /// A floating-point type the matcher can run in.
 pub trait Real:
@@ -309,13 +330,13 @@ fn axpy_plain<T: Real>(y: &mut [T], alpha: T, x: &[T]) {
     }
 }
 
-crate::core::simd::multiversion! {
+simd::multiversion! {
     fn dot_f32(a: &[f32], b: &[f32], out: &mut f32) {
         *out = dot_lanes(a, b);
     }
 }
 
-crate::core::simd::multiversion! {
+simd::multiversion! {
     fn axpy_f32(y: &mut [f32], alpha: f32, x: &[f32]) {
         axpy_plain(y, alpha, x);
     }
@@ -335,19 +356,16 @@ fn reduce_lanes<T: Real>(acc: &[T; LANES]) -> T {
     s[0]
 }
 
+/// Runs the build of an f32 primitive that [`simd::level`] allows. The `avx2` and `avx512` builds
+/// are `#[target_feature]` functions that may use fused multiply-adds, so they run only at the
+/// levels that include FMA as well as their vector width.
 #[inline(always)]
 fn dispatch_f32<R>(generic: impl FnOnce() -> R, avx2: impl FnOnce() -> R, avx512: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return avx512();
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return avx2();
-        }
+    match simd::level() {
+        Level::Avx512 => avx512(),
+        Level::Avx2Fma => avx2(),
+        Level::Avx2 | Level::Baseline => generic(),
     }
-    let _ = (&avx2, &avx512);
-    generic()
 }
 
 /// `exp(x)` in f32 for all finite and infinite `x`, vectorisable; NaN maps to NaN.
@@ -670,13 +688,7 @@ mod tests {
         let v: Vec<f32> = (0..1003).map(|i| ((i * 37 % 101) as f32) * -0.37).collect();
         let mut a = v.clone();
         let mut b = v.clone();
-        let fused = cfg!(target_arch = "x86_64") && {
-            #[cfg(target_arch = "x86_64")]
-            let f = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
-            #[cfg(not(target_arch = "x86_64"))]
-            let f = false;
-            f
-        };
+        let fused = simd::level() >= Level::Avx2Fma;
         // The portable fused form (software fma where there is no instruction) is bit-identical to
         // the vectorised fused form.
         let sa = if fused { exp_sum_impl::<true>(&mut a, 1.5) } else { exp_sum_impl::<false>(&mut a, 1.5) };

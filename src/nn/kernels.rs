@@ -34,19 +34,35 @@
 //!
 //! A unit holds one `M × QW` panel of scores at a time (a quarter of a `QUERY_TILE × M` block with
 //! AVX-512). Every unit performs a fixed sequence of operations that depends only on the problem
-//! size, so results do not depend on the thread count; they do depend on the instruction set (as
-//! the gemm path's do), because AVX-512 and AVX2 use different panel widths.
+//! size, so results do not depend on the thread count. Nor do they depend on which of the two
+//! kernels runs: the panel and block widths only group queries, keys and channels, while every
+//! query's scores, maximum, exponentials, sums and value products are the same lane-wise
+//! operations in the same order (channel order, key order, blocks of `JB` keys), so the AVX-512
+//! and AVX2 kernels give the same bits (the tests check this).
+//!
+//! # Which kernel runs
+//! The SIMD level of `crate::core::simd` decides, so `OPENGLUE_SIMD` forces it like every other
+//! vectorised path: attention uses the AVX-512 kernel at level `Avx512` (when `dh` is a multiple of
+//! 8), the AVX2 + FMA kernel from `Avx2Fma` (when `dh` is even), and the convolution its AVX2 + FMA
+//! kernel from `Avx2Fma`. Otherwise (`OPENGLUE_SIMD=baseline`, a CPU without AVX2 and FMA, other
+//! architectures) the callers run the generic gemm paths. The kernels use fused multiply-adds and
+//! their own exponential, so their f32 results differ in the last bits from the generic paths'.
+
+#[cfg(target_arch = "x86_64")]
+use crate::core::simd::{self, Level};
 
 /// Keys per block of the value product: `JB × QW` scores plus `JB × dh` values stay in L1.
-pub const JB: usize = 128;
+pub(crate) const JB: usize = 128;
 
-/// Softmax attention of all heads with a fused kernel, if this CPU has one for this shape.
+/// Softmax attention of all heads with a fused kernel, if [`crate::core::simd::level`] allows one for this
+/// shape: the AVX-512 kernel from `Avx512` when `dh` is a multiple of 8, else the AVX2 kernel from
+/// `Avx2Fma` when `dh` is even.
 ///
 /// `q (D, N)`, `k (D, M)`, `v (D, M)` and `out (D, N)` are standard-layout slices; `query_tile` is
 /// the work-unit size of the caller. Returns `false`, without touching `out`, when no kernel
 /// applies; the caller then runs the generic path.
 #[allow(clippy::too_many_arguments)]
-pub fn softmax_attention_f32(
+pub(crate) fn softmax_attention_f32(
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -65,14 +81,12 @@ pub fn softmax_attention_f32(
         }
         assert!(q.len() == d * n && k.len() == d * m && v.len() == d * m && out.len() == d * n);
         let shape = x86::Shape { n, m, dh, heads, query_tile };
-        if std::arch::is_x86_feature_detected!("avx512f") && dh.is_multiple_of(x86::CB_512) {
+        let level = simd::level();
+        if level >= Level::Avx512 && dh.is_multiple_of(x86::CB_512) {
             x86::attention(x86::Isa::Avx512, shape, q, k, v, out);
             return true;
         }
-        if std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma")
-            && dh.is_multiple_of(2)
-        {
+        if level >= Level::Avx2Fma && dh.is_multiple_of(2) {
             x86::attention(x86::Isa::Avx2, shape, q, k, v, out);
             return true;
         }
@@ -81,8 +95,8 @@ pub fn softmax_attention_f32(
     false
 }
 
-/// A 1×1 convolution `y (out, N) = W (out, in) · [x_0; x_1; …] + b` with a fused kernel, if this
-/// CPU has one (AVX2 + FMA): `parts` are `(x_p, rows_p)`, each a standard-layout `(rows_p, N)` slice,
+/// A 1×1 convolution `y (out, N) = W (out, in) · [x_0; x_1; …] + b` with a fused kernel, if
+/// [`crate::core::simd::level`] allows it (`Avx2Fma` and up; it uses AVX2 and FMA only): `parts` are `(x_p, rows_p)`, each a standard-layout `(rows_p, N)` slice,
 /// their rows summing to `in`; `w` is `(out, in)` row-major, `y` `(out, N)` standard layout and
 /// overwritten. Returns `false`, without touching `y`, when no kernel applies.
 ///
@@ -91,7 +105,7 @@ pub fn softmax_attention_f32(
 /// once into a contiguous `in × 16` block that all output blocks then read from L1. Each output is
 /// `b[o] + Σ_c W[o][c]·x[c][i]` accumulated in channel order with fused multiply-adds, so results do
 /// not depend on the thread count or the point chunking.
-pub fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize, y: &mut [f32]) -> bool {
+pub(crate) fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize, y: &mut [f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         let out = bias.len();
@@ -101,7 +115,7 @@ pub fn conv1x1_f32(w: &[f32], bias: &[f32], parts: &[(&[f32], usize)], n: usize,
         }
         assert!(w.len() == out * inputs && y.len() == out * n);
         assert!(parts.iter().all(|(x, k)| x.len() == k * n));
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if simd::level() >= Level::Avx2Fma {
             x86::conv1x1(w, bias, parts, n, y);
             return true;
         }
@@ -141,7 +155,9 @@ mod x86 {
     /// Query vectors per panel (so `QW = NV × lanes`).
     const NV: usize = 2;
 
-    #[derive(Clone, Copy, PartialEq, Eq)]
+    /// Which instantiation of the attention kernel runs; [`super::softmax_attention_f32`] picks it
+    /// from the SIMD level.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum Isa {
         Avx512,
         Avx2,
@@ -368,7 +384,7 @@ mod x86 {
             let tp = t.div_ceil(qw) * qw;
             // 16 spare floats to align the buffers to a cache line (see `unit`).
             with_scratch::<f32, _>(dh * tp + m * qw + dh * qw + 16, |buf| {
-                // SAFETY: the ISA was detected by the caller; the unit writes only rows
+                // SAFETY: the caller chose `isa` from simd::level(); the unit writes only rows
                 // [h·dh, (h+1)·dh) × columns [t0, t0 + t) of `out`, which no other unit writes.
                 unsafe {
                     match isa {
@@ -411,7 +427,7 @@ mod x86 {
         let chunk = crate::nn::layers::POINT_CHUNK;
         for_each_unit(n.div_ceil(chunk), |u| {
             let (i0, i1) = (u * chunk, n.min((u + 1) * chunk));
-            // SAFETY: AVX2 and FMA were detected by the caller; the unit writes only columns
+            // SAFETY: the caller saw simd::level() ≥ Avx2Fma (AVX2 and FMA); the unit writes only columns
             // [i0, i1) of y, which no other unit writes.
             unsafe { conv_unit_avx2(wp, bias, parts, n, i0, i1, yp) };
         });
@@ -746,11 +762,14 @@ mod tests {
     #[test]
     fn fused_attention_matches_reference_on_every_isa() {
         use super::x86::{attention, Isa, Shape};
+        use crate::core::simd::{self, Level};
+        // Every kernel the level allows, so that `OPENGLUE_SIMD=avx2` tests the AVX2 one alone.
+        let level = simd::level();
         let mut isas = Vec::new();
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if level >= Level::Avx512 {
             isas.push(Isa::Avx512);
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if level >= Level::Avx2Fma {
             isas.push(Isa::Avx2);
         }
         // Partial query tiles and panels, key counts off the block sizes, several head widths.
@@ -767,6 +786,7 @@ mod tests {
             let k = data(d * m, 2, 6.0);
             let v = data(d * m, 3, 2.0);
             let want = reference(&q, &k, &v, d, n, m, heads);
+            let mut first: Option<(Isa, Vec<u32>)> = None;
             for &isa in &isas {
                 let dh = d / heads;
                 if dh % if isa == Isa::Avx512 { super::x86::CB_512 } else { 2 } != 0 {
@@ -776,6 +796,11 @@ mod tests {
                 attention(isa, Shape { n, m, dh, heads, query_tile: tile }, &q, &k, &v, &mut out);
                 let worst = out.iter().zip(&want).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
                 assert!(worst < 2e-5, "d={d} heads={heads} n={n} m={m}: error {worst}");
+                let bits: Vec<u32> = out.iter().map(|x| x.to_bits()).collect();
+                match &first {
+                    None => first = Some((isa, bits)),
+                    Some((other, b)) => assert!(*b == bits, "d={d} heads={heads} n={n} m={m}: {isa:?} ≠ {other:?}"),
+                }
             }
         }
     }
@@ -818,5 +843,140 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Set in the child processes of [`matcher_keeps_its_promises_under_openglue_simd`]: the file
+    /// the child writes its matcher outputs to.
+    const CHILD_OUTPUT: &str = "OPENGLUE_SIMD_TEST_OUTPUT";
+
+    /// The log assignments of a small random softmax-attention model (so that both fused kernels
+    /// would run) in f32 and f64.
+    fn matcher_outputs() -> (Vec<f32>, Vec<f64>) {
+        use crate::core::SplitMix64;
+        use crate::features::laf::laf_from_center_scale_ori;
+        use crate::features::{Features, SideInfoMethod};
+        use crate::nn::weights::random::random_state_dict;
+        use crate::nn::{AttentionKind, MatcherConfig, OpenGlue};
+        let d = 64;
+        let features = |n: usize, seed: u64| {
+            let mut rng = SplitMix64(seed);
+            let keypoints: Vec<[f32; 2]> =
+                (0..n).map(|_| [rng.range(0.0, 639.0) as f32, rng.range(0.0, 479.0) as f32]).collect();
+            let lafs = keypoints
+                .iter()
+                .map(|&c| laf_from_center_scale_ori(c, rng.range(2.0, 30.0) as f32, rng.range(-3.1, 3.1) as f32))
+                .collect();
+            Features {
+                responses: (0..n).map(|_| rng.range(0.0, 0.1) as f32).collect(),
+                descriptors: (0..n * d).map(|_| (rng.normal() * 0.1) as f32).collect(),
+                descriptor_dim: d,
+                image_size: [640, 480],
+                keypoints,
+                lafs,
+            }
+        };
+        let (f0, f1) = (features(230, 1), features(301, 2));
+        let mut cfg = MatcherConfig::paper_default(d, SideInfoMethod::ScaleRotation);
+        cfg.num_stages = 2;
+        cfg.attention = AttentionKind::Softmax;
+        let sd = random_state_dict(&cfg, 42);
+        let f32_out = OpenGlue::<f32>::from_state_dict(&sd, cfg.clone()).unwrap().match_features(&f0, &f1).unwrap();
+        let f64_out = OpenGlue::<f64>::from_state_dict(&sd, cfg).unwrap().match_features(&f0, &f1).unwrap();
+        (f32_out.log_assignment.iter().copied().collect(), f64_out.log_assignment.iter().copied().collect())
+    }
+
+    /// The fused kernels run exactly when `crate::core::simd::level()` allows them, and the one
+    /// that runs is the kernel of that level.
+    fn kernels_follow_the_level() {
+        let (d, heads, n, m) = (64, 2, 40, 50);
+        let (q, k, v) = (data(d * n, 1, 6.0), data(d * m, 2, 6.0), data(d * m, 3, 2.0));
+        let mut out = vec![f32::NAN; d * n];
+        let ran = super::softmax_attention_f32(&q, &k, &v, d, n, m, heads, 16, &mut out);
+        let (w, b, x) = (data(6 * 5, 4, 1.0), data(6, 5, 1.0), data(5 * 17, 6, 1.0));
+        let mut y = vec![f32::NAN; 6 * 17];
+        let conv_ran = super::conv1x1_f32(&w, &b, &[(&x, 5)], 17, &mut y);
+        #[cfg(target_arch = "x86_64")]
+        {
+            use super::x86::{attention, Isa, Shape};
+            use crate::core::simd::{self, Level};
+            let level = simd::level();
+            let expected = if level >= Level::Avx512 {
+                Some(Isa::Avx512)
+            } else if level >= Level::Avx2Fma {
+                Some(Isa::Avx2)
+            } else {
+                None
+            };
+            assert_eq!(ran, expected.is_some(), "attention kernel at level {level:?}");
+            assert_eq!(conv_ran, level >= Level::Avx2Fma, "convolution kernel at level {level:?}");
+            if let Some(isa) = expected {
+                let mut want = vec![f32::NAN; d * n];
+                attention(isa, Shape { n, m, dh: d / heads, heads, query_tile: 16 }, &q, &k, &v, &mut want);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(bits(&out) == bits(&want), "level {level:?} did not run the kernel of {isa:?}");
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        assert!(!ran && !conv_ran);
+    }
+
+    /// Whether the level includes FMA, which is all that f32 results depend on (see the test below).
+    fn level_has_fma() -> bool {
+        crate::core::simd::level() >= crate::core::simd::Level::Avx2Fma
+    }
+
+    /// Runs this test binary again with `OPENGLUE_SIMD=baseline` and `avx2` (the level is decided
+    /// once per process, so only a fresh process can change it) and checks what the docs promise
+    /// across levels: each level runs its own kernels; f64 results are the same bits at every level
+    /// (no f64 code path depends on it); f32 results are the same bits at any two levels that agree
+    /// on FMA, and otherwise differ in the last bits only, by far less than the 1e-4 the golden
+    /// tests allow against PyTorch.
+    #[test]
+    fn matcher_keeps_its_promises_under_openglue_simd() {
+        kernels_follow_the_level();
+        let (want32, want64) = matcher_outputs();
+        let child = concat!(module_path!(), "::child_reports_its_outputs");
+        let child = child.split_once("::").map_or(child, |(_crate, path)| path);
+        for setting in ["baseline", "avx2"] {
+            let path = std::env::temp_dir().join(format!("openglue-simd-{}-{setting}.bin", std::process::id()));
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args([child, "--exact", "--ignored", "--nocapture", "--test-threads=1"])
+                .env("OPENGLUE_SIMD", setting)
+                .env(CHILD_OUTPUT, &path)
+                .output()
+                .unwrap();
+            let log = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+            assert!(out.status.success() && log.contains("1 passed"), "OPENGLUE_SIMD={setting}:\n{log}");
+            let bytes = std::fs::read(&path).unwrap();
+            std::fs::remove_file(&path).unwrap();
+            assert_eq!(bytes.len(), 1 + 4 * want32.len() + 8 * want64.len(), "OPENGLUE_SIMD={setting}");
+            let (child_fma, b32, b64) =
+                (bytes[0] == 1, &bytes[1..1 + 4 * want32.len()], &bytes[1 + 4 * want32.len()..]);
+            let got32: Vec<f32> = b32.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+            let got64: Vec<f64> = b64.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+            let bits64 = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert!(bits64(&got64) == bits64(&want64), "OPENGLUE_SIMD={setting} changed the f64 result");
+            if child_fma == level_has_fma() {
+                let bits32 = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(bits32(&got32) == bits32(&want32), "OPENGLUE_SIMD={setting} changed the f32 result");
+            } else {
+                let worst = got32.iter().zip(&want32).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(worst <= 1e-5, "OPENGLUE_SIMD={setting}: f32 log assignment differs by {worst}");
+            }
+        }
+    }
+
+    /// The child half of [`matcher_keeps_its_promises_under_openglue_simd`]; does nothing when run
+    /// on its own.
+    #[test]
+    #[ignore = "run by matcher_keeps_its_promises_under_openglue_simd"]
+    fn child_reports_its_outputs() {
+        let Some(path) = std::env::var_os(CHILD_OUTPUT) else { return };
+        kernels_follow_the_level();
+        let (out32, out64) = matcher_outputs();
+        let mut bytes = vec![u8::from(level_has_fma())];
+        bytes.extend(out32.iter().flat_map(|x| x.to_le_bytes()));
+        bytes.extend(out64.iter().flat_map(|x| x.to_le_bytes()));
+        std::fs::write(path, bytes).unwrap();
     }
 }

@@ -45,9 +45,12 @@ impl<T: Real> Conv1x1<T> {
         })
     }
 
+    /// Input channels.
     pub fn inputs(&self) -> usize {
         self.weight.ncols()
     }
+
+    /// Output channels.
     pub fn outputs(&self) -> usize {
         self.weight.nrows()
     }
@@ -115,9 +118,10 @@ impl<T: Real> Conv1x1<T> {
         });
     }
 
-    /// The fused f32 kernel of [`crate::nn::kernels::conv1x1_f32`] when `T` is f32, every part is in
-    /// standard layout and the CPU has one; `false` (nothing written) otherwise. f64 always takes the
-    /// gemm path, so its sequence of operations is unchanged.
+    /// The fused f32 kernel of `crate::nn::kernels::conv1x1_f32` when `T` is f32, every part is in
+    /// standard layout and the SIMD level allows it (`crate::core::simd`: AVX2 and FMA, so not under
+    /// `OPENGLUE_SIMD=baseline`); `false` (nothing written) otherwise. f64 always takes the gemm
+    /// path, so its sequence of operations is unchanged.
     fn forward_cat_fused(&self, parts: &[ArrayView2<'_, T>], y: &mut Array2<T>) -> bool {
         if std::any::TypeId::of::<T>() != std::any::TypeId::of::<f32>() {
             return false;
@@ -146,11 +150,14 @@ impl<T: Real> Conv1x1<T> {
 /// per-channel `scale` and `shift` as PyTorch's CPU inference kernel does.
 #[derive(Debug, Clone)]
 pub struct BatchNorm<T> {
+    /// `weight / sqrt(running_var + eps)` per channel.
     pub scale: Array1<T>,
+    /// `bias − running_mean · scale` per channel.
     pub shift: Array1<T>,
 }
 
 impl<T: Real> BatchNorm<T> {
+    /// PyTorch's default `eps` of `BatchNorm1d`, assumed because state dicts do not store it.
     pub const EPS: f64 = 1e-5;
 
     /// Loads `{prefix}.{weight, bias, running_mean, running_var}` (each `(channels,)`).
@@ -192,7 +199,9 @@ impl<T: Real> BatchNorm<T> {
 /// BatchNorm1d block (state-dict indices `3i`, `3i + 2`), then a final Conv1d (index `3(L−1)`).
 #[derive(Debug, Clone)]
 pub struct FeedForward<T> {
+    /// The Conv1d → ReLU → BatchNorm1d blocks, in order.
     pub hidden: Vec<(Conv1x1<T>, BatchNorm<T>)>,
+    /// The final Conv1d, without activation or normalisation.
     pub last: Conv1x1<T>,
 }
 

@@ -44,6 +44,8 @@
 //! thread count.
 
 use crate::core::parallel::{for_each_unit, SharedMut};
+#[cfg(target_arch = "x86_64")]
+use crate::core::simd::{self, Level};
 pub use crate::features::sift::pyramid::{reflect101, GrayImage};
 
 /// Levels per octave over which the blur doubles (`n_levels`).
@@ -110,13 +112,14 @@ pub fn gaussian_kernel2d_f32(ksize: usize, sigma: f32) -> Vec<f32> {
 }
 
 /// `out[i] = fma(a[i], k, out[i])`: one rounding per tap, as PyTorch's CPU kernels compute the
-/// accumulation (`addcmul_`, convolutions). Hardware FMA when the CPU has it, else the exact
-/// software `mul_add`; the result is the same bits either way.
+/// accumulation (`addcmul_`, convolutions). Hardware FMA where the SIMD level has it
+/// (`crate::core::simd`, `Avx2Fma` and up), else the exact software `mul_add`; the result is the
+/// same bits either way.
 pub fn fma_accumulate(out: &mut [f32], a: &[f32], k: f32) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports the enabled features.
+        if simd::level() >= Level::Avx2Fma {
+            // SAFETY: the level includes both enabled features.
             unsafe { fma_accumulate_x86(out, a, k) };
             return;
         }
@@ -139,11 +142,12 @@ unsafe fn fma_accumulate_x86(out: &mut [f32], a: &[f32], k: f32) {
 
 /// One output row of the bilinear resize: `t_r = fma(p[r, x₀], 1 − λx, p[r, x₁]·λx)` per source
 /// row, `out = fma(t₀, 1 − λy, t₁·λy)` (PyTorch's `t0 * w0 + t1 * w1`, contracted to an FMA).
+/// Hardware FMA under the same condition as [`fma_accumulate`], with the same bits either way.
 fn bilinear_row(out: &mut [f32], r0: &[f32], r1: &[f32], xt: &[(usize, usize, f32, f32)], wy0: f32, wy1: f32) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports the enabled features.
+        if simd::level() >= Level::Avx2Fma {
+            // SAFETY: the level includes both enabled features.
             unsafe { bilinear_row_x86(out, r0, r1, xt, wy0, wy1) };
             return;
         }
@@ -338,7 +342,9 @@ pub fn scale_space_kernels() -> Vec<(f64, Vec<f32>)> {
 /// One octave: its Gaussian levels (empty unless kept) and DoG levels.
 #[derive(Debug, Clone)]
 pub struct Octave {
+    /// The octave's `OCTAVE_LEVELS` Gaussian levels when the scale space keeps them, else empty.
     pub levels: Vec<GrayImage>,
+    /// `dog[l − 1] = level l − level (l − 1)` for `l in 1..OCTAVE_LEVELS`.
     pub dog: Vec<GrayImage>,
     /// `((W − 1)/(W_o − 1), (H − 1)/(H_o − 1))`: octave pixels to input pixels (f64, as kornia).
     pub to_image: (f64, f64),
