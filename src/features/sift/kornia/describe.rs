@@ -48,6 +48,8 @@ pub struct Describer {
 }
 
 impl Describer {
+    /// `SIFTDescriptor(41)`'s weighting window and pooling kernel; RootSIFT output when `rootsift`,
+    /// else kornia's clipped L2-normalised SIFT.
     pub fn new(rootsift: bool) -> Describer {
         let sigma = (PATCH as f64 / 2f64.sqrt()) as f32;
         Describer { gk: gaussian_kernel2d_f32(PATCH, sigma), pk: pooling_kernel(), rootsift }

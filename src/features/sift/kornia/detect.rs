@@ -43,11 +43,15 @@ use crate::features::sift::pyramid::{block_extremes, screen_row};
 /// A refined scale-space candidate in octave coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Candidate {
+    /// The refined value of step 3 of the module docs (signed; what top-k ranks by).
     pub response: f32,
     /// Refined level coordinate `s` (0..D−1).
     pub s: f32,
+    /// Refined column, octave pixels.
     pub x: f32,
+    /// Refined row, octave pixels.
     pub y: f32,
+    /// Octave index (0 = the doubled image).
     pub octave: usize,
     /// Flat voxel index `(s·H + y)·W + x` of the extremum (kornia's candidate order).
     pub voxel: usize,
@@ -56,7 +60,9 @@ pub struct Candidate {
 /// A detection: LAF in input pixels (before orientation) and its signed response.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
+    /// The upright LAF `[A | c]` of [`candidate_laf`].
     pub laf: [[f32; 3]; 2],
+    /// The candidate's signed response.
     pub response: f32,
 }
 

@@ -45,6 +45,7 @@ pub fn level_count(w: usize, h: usize, ps: usize) -> usize {
 
 /// The image pyramid for patch sampling: `levels[0]` is the image.
 pub struct PatchPyramid {
+    /// The image, then each level kornia's `pyrdown` of the one before.
     pub levels: Vec<GrayImage>,
 }
 
@@ -76,6 +77,7 @@ pub struct PatchSampler<'a> {
 }
 
 impl<'a> PatchSampler<'a> {
+    /// The grid constants of `ps × ps` patches sampled from `pyr`.
     pub fn new(pyr: &'a PatchPyramid, ps: usize) -> PatchSampler<'a> {
         let (w, h) = (pyr.levels[0].width, pyr.levels[0].height);
         let n_levels = level_count(w, h, ps).min(pyr.levels.len());
