@@ -9,7 +9,7 @@
 //! `[-ln2/2, ln2/2]`, within 3 ulp of libm's `expf` in either form below; a unit test checks both)
 //! written so that LLVM vectorises it. It is evaluated in two forms:
 //! - [`exp_f32`] uses separate multiplies and adds (Rust never contracts them into FMAs), so it
-//!   gives the same bits on every CPU and at every level of [`crate::core::simd`]; the SIFT sample
+//!   gives the same bits on every CPU and at every level of `crate::core::simd`; the SIFT sample
 //!   loops use it.
 //! - The f32 [`Real::exp_shifted_sum`], [`Real::logsumexp_plus`] and [`Real::logsumexp_cols_plus`]
 //!   (the generic softmax-attention path and Sinkhorn) turn each of its multiply-adds into one

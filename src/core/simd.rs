@@ -131,7 +131,7 @@ fn capped(cpu: Level, setting: Option<&str>) -> Level {
 /// ```ignore
 /// multiversion! {
 ///     /// docs
-///     pub(crate) fn name(a: &[f32], b: &mut [f32]) { … }
+///     pub(crate) fn name(a: &[f32], b: &mut [f32]) { /* … */ }
 /// }
 /// ```
 ///

@@ -1,5 +1,5 @@
 //! Hand-written f32 kernels for the hot loops of the matcher: softmax attention (below) and the
-//! 1×1 convolutions ([`conv1x1_f32`], AVX2 + FMA; its own docs say what it computes).
+//! 1×1 convolutions (`conv1x1_f32`, AVX2 + FMA; its own docs say what it computes).
 //!
 //! # Why
 //! Calling a general gemm twice per (head, query tile) spends much of its time packing: it packs
@@ -25,11 +25,11 @@
 //!   stored.
 //! - **softmax**: along a row of `S` the lanes are queries, so `exp` and the running sums are plain
 //!   lane-wise vector operations over the rows, with no horizontal reductions. The scale carries
-//!   `log2(e)`, so the exponential is `2^x` of `x ≤ 0` (see [`x86`]).
+//!   `log2(e)`, so the exponential is `2^x` of `x ≤ 0` (see the `x86` module).
 //! - **values**: `outᵀ[c][i] = Σ_j v_t[j][c] · S[j][i]` with the values pre-transposed to `(M, dh)`
 //!   per head: `CB channels × QW queries` accumulate in registers, `S` rows are loaded and the `CB`
 //!   values of key `j` (contiguous in `v_t`) are broadcast. The result `(dh, QW)` is already in the
-//!   channel-major layout of `out`. Keys are processed in blocks of [`JB`], exponentiated just
+//!   channel-major layout of `out`. Keys are processed in blocks of `JB`, exponentiated just
 //!   before use so that the block (and its values) stay in L1 for the `dh / CB` channel passes.
 //!
 //! A unit holds one `M × QW` panel of scores at a time (a quarter of a `QUERY_TILE × M` block with

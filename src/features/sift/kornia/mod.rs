@@ -22,7 +22,7 @@
 //!
 //! **Stages** (each module documents its formulas):
 //! 1. [`pyramid`]: the scale space (doubled image, 6 levels per octave, σ = 1.6·2^{l/3}) and DoG;
-//! 2. [`detect`]: 3×3×3 extrema of the DoG (maxima and minima), quadratic refinement
+//! 2. [`detect`](mod@detect): 3×3×3 extrema of the DoG (maxima and minima), quadratic refinement
 //!    (`ConvQuadInterp3d(10)`), the 5-px border rule, the `max_keypoints` strongest by signed
 //!    response, upright LAFs `6σ` in input pixels; then OpenGlue's `run_nms` (strict maxima of the
 //!    response in a 9×9 window around the rounded centres, one detection per pixel) and top-k;
