@@ -1,0 +1,308 @@
+//! Steps 3–4 and 6 of OpenCV's SIFT (see the [parent module](super)): DoG extrema, their
+//! refinement, OpenCV's keypoint order and duplicate removal, and the radius NMS that computes
+//! orientations only for the keypoints it keeps.
+
+use std::sync::Mutex;
+
+use super::orient::orientations;
+use super::{round_f32, CvKeypoint, Pyramid, SampleScratch, N_LAYERS, SIGMA};
+use crate::core::parallel::for_each_unit;
+use crate::features::sift::pyramid::{block_extremes, screen_row, GrayImage};
+
+const IMG_BORDER: usize = 5;
+const MAX_INTERP_STEPS: usize = 5;
+const CONTRAST_THRESHOLD: f32 = -10000.0;
+const EDGE_THRESHOLD: f32 = -10000.0;
+
+/// Step 4 for the extremum at (layer, r, c) of octave `o`; returns the keypoint (octave
+/// coordinates ×2^o, before the halving) and the final integer (layer, r, c).
+fn adjust_local_extremum(
+    dog: &[GrayImage],
+    o: usize,
+    mut layer: usize,
+    mut r: usize,
+    mut c: usize,
+) -> Option<(CvKeypoint, usize, usize, usize)> {
+    let img_scale = 1.0f32 / 255.0;
+    let deriv_scale = img_scale * 0.5;
+    let second_deriv_scale = img_scale;
+    let cross_deriv_scale = img_scale * 0.25;
+    let (mut xi, mut xr, mut xc) = (0f32, 0f32, 0f32);
+    let mut i = 0;
+    let (w, h) = (dog[layer].width, dog[layer].height);
+    while i < MAX_INTERP_STEPS {
+        let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+        let d = [
+            (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
+            (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
+            (next.at(c, r) - prev.at(c, r)) * deriv_scale,
+        ];
+        let v2 = img.at(c, r) * 2.0;
+        let dxx = (img.at(c + 1, r) + img.at(c - 1, r) - v2) * second_deriv_scale;
+        let dyy = (img.at(c, r + 1) + img.at(c, r - 1) - v2) * second_deriv_scale;
+        let dss = (next.at(c, r) + prev.at(c, r) - v2) * second_deriv_scale;
+        let dxy = (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1))
+            * cross_deriv_scale;
+        let dxs = (next.at(c + 1, r) - next.at(c - 1, r) - prev.at(c + 1, r) + prev.at(c - 1, r)) * cross_deriv_scale;
+        let dys = (next.at(c, r + 1) - next.at(c, r - 1) - prev.at(c, r + 1) + prev.at(c, r - 1)) * cross_deriv_scale;
+        let a = [[dxx, dxy, dxs], [dxy, dyy, dys], [dxs, dys, dss]];
+        let x = solve3(&a, &d);
+        xi = -x[2];
+        xr = -x[1];
+        xc = -x[0];
+        if xi.abs() < 0.5 && xr.abs() < 0.5 && xc.abs() < 0.5 {
+            break;
+        }
+        let big = (i32::MAX / 3) as f32;
+        if xi.abs() > big || xr.abs() > big || xc.abs() > big {
+            return None;
+        }
+        let nc = c as i64 + round_f32(xc) as i64;
+        let nr = r as i64 + round_f32(xr) as i64;
+        let nl = layer as i64 + round_f32(xi) as i64;
+        if nl < 1
+            || nl > N_LAYERS as i64
+            || nc < IMG_BORDER as i64
+            || nc >= (w - IMG_BORDER) as i64
+            || nr < IMG_BORDER as i64
+            || nr >= (h - IMG_BORDER) as i64
+        {
+            return None;
+        }
+        c = nc as usize;
+        r = nr as usize;
+        layer = nl as usize;
+        i += 1;
+    }
+    if i >= MAX_INTERP_STEPS {
+        return None;
+    }
+    let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+    let d = [
+        (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
+        (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
+        (next.at(c, r) - prev.at(c, r)) * deriv_scale,
+    ];
+    let t = d[0] * xc + d[1] * xr + d[2] * xi;
+    let contr = img.at(c, r) * img_scale + t * 0.5;
+    if contr.abs() * (N_LAYERS as f32) < CONTRAST_THRESHOLD {
+        return None;
+    }
+    let v2 = img.at(c, r) * 2.0;
+    let dxx = (img.at(c + 1, r) + img.at(c - 1, r) - v2) * second_deriv_scale;
+    let dyy = (img.at(c, r + 1) + img.at(c, r - 1) - v2) * second_deriv_scale;
+    let dxy =
+        (img.at(c + 1, r + 1) - img.at(c - 1, r + 1) - img.at(c + 1, r - 1) + img.at(c - 1, r - 1)) * cross_deriv_scale;
+    let tr = dxx + dyy;
+    let det = dxx * dyy - dxy * dxy;
+    if det <= 0.0 || tr * tr * EDGE_THRESHOLD >= (EDGE_THRESHOLD + 1.0) * (EDGE_THRESHOLD + 1.0) * det {
+        return None;
+    }
+    let scale = (1u32 << o) as f32;
+    let kp = CvKeypoint {
+        pt: [(c as f32 + xc) * scale, (r as f32 + xr) * scale],
+        size: SIGMA * 2f32.powf((layer as f32 + xi) / N_LAYERS as f32) * scale * 2.0,
+        angle: 0.0,
+        response: contr.abs(),
+        pyr_octave: o,
+        layer,
+        packed_octave: o as i32 + ((layer as i32) << 8) + (round_f32((xi + 0.5) * 255.0) << 16),
+    };
+    Some((kp, layer, r, c))
+}
+
+/// `x = A⁻¹ b` by Cramer's rule in f32 (OpenCV's `Matx33f::solve(…, DECOMP_LU)`); zero when
+/// `det A = 0`.
+fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> [f32; 3] {
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[2][1] * a[1][2]) - a[0][1] * (a[1][0] * a[2][2] - a[2][0] * a[1][2])
+        + a[0][2] * (a[1][0] * a[2][1] - a[2][0] * a[1][1]);
+    if det == 0.0 {
+        return [0.0; 3];
+    }
+    let d = 1.0 / det;
+    [
+        d * (b[0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (b[1] * a[2][2] - a[1][2] * b[2])
+            + a[0][2] * (b[1] * a[2][1] - a[1][1] * b[2])),
+        d * (a[0][0] * (b[1] * a[2][2] - a[1][2] * b[2]) - b[0] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * b[2] - b[1] * a[2][0])),
+        d * (a[0][0] * (a[1][1] * b[2] - b[1] * a[2][1]) - a[0][1] * (a[1][0] * b[2] - b[1] * a[2][0])
+            + b[0] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])),
+    ]
+}
+
+/// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
+/// and where its orientation histogram is taken.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    /// The keypoint, `angle = 0` (octave coordinates ×2^o, before the halving of step 6).
+    pub kp: CvKeypoint,
+    /// Integer position (layer, row, column) in its octave after refinement.
+    pub(super) at: (usize, usize, usize),
+}
+
+/// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response
+/// descending, octave descending; the angle is not known yet).
+pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
+    // Work units: (octave, band of 32 rows), all layers.
+    const ROWS: usize = 32;
+    let mut units = Vec::new();
+    for (o, dog) in pyr.dog.iter().enumerate() {
+        let h = dog[0].height;
+        if h <= 2 * IMG_BORDER || dog[0].width <= 2 * IMG_BORDER {
+            continue;
+        }
+        let mut r = IMG_BORDER;
+        while r < h - IMG_BORDER {
+            units.push((o, r, (r + ROWS).min(h - IMG_BORDER)));
+            r += ROWS;
+        }
+    }
+    let slots: Vec<Mutex<Vec<Candidate>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(units.len(), |u| {
+        let (o, r0, r1) = units[u];
+        let dog = &pyr.dog[o];
+        let w = dog[0].width;
+        let mut out = Vec::new();
+        // Per DoG layer, the max / min of the 3×3 block around each pixel of the current row.
+        let mut hi = vec![vec![0f32; w]; N_LAYERS + 2];
+        let mut lo = vec![vec![0f32; w]; N_LAYERS + 2];
+        let mut pass = vec![false; w];
+        let mut col = vec![0f32; 2 * w];
+        for r in r0..r1 {
+            for (p, plane) in dog.iter().enumerate() {
+                block_extremes(plane, r, &mut col, &mut hi[p], &mut lo[p]);
+            }
+            for layer in 1..=N_LAYERS {
+                // Screen with the 3×3×3 max / min including the centre (branch-free, vectorised):
+                // `v ≥` all 26 neighbours implies that `v` is the block's max (`≤` all: its min).
+                // Only the few voxels that pass get the exact test, so the candidates are unchanged.
+                let row = dog[layer].row(r);
+                let his = [&hi[layer - 1][..], &hi[layer][..], &hi[layer + 1][..]];
+                let los = [&lo[layer - 1][..], &lo[layer][..], &lo[layer + 1][..]];
+                screen_row(row, his, los, IMG_BORDER, w - IMG_BORDER, &mut pass);
+                let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+                for c in IMG_BORDER..w - IMG_BORDER {
+                    if !pass[c] || !is_extremum(row[c], c, r, cur, prev, next) {
+                        continue;
+                    }
+                    if let Some((kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) {
+                        out.push(Candidate { kp, at: (l1, r1_, c1) });
+                    }
+                }
+            }
+        }
+        *slots[u].lock().unwrap() = out;
+    });
+    let mut cands: Vec<Candidate> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
+    // Candidates all have angle 0, so this is step 6's order without the angle key.
+    cands.sort_by(|a, b| opencv_order(&a.kp, &b.kp));
+    cands
+}
+
+/// Step 6's sort (OpenCV's `KeypointGreater`): x, y, size descending, angle, response descending,
+/// octave descending.
+fn opencv_order(a: &CvKeypoint, b: &CvKeypoint) -> std::cmp::Ordering {
+    a.pt[0]
+        .total_cmp(&b.pt[0])
+        .then(a.pt[1].total_cmp(&b.pt[1]))
+        .then(b.size.total_cmp(&a.size))
+        .then(a.angle.total_cmp(&b.angle))
+        .then(b.response.total_cmp(&a.response))
+        .then(b.packed_octave.cmp(&a.packed_octave))
+}
+
+/// Step 6's halving: doubled-image coordinates and size to input-image ones.
+fn halve(mut k: CvKeypoint) -> CvKeypoint {
+    k.pt = [k.pt[0] * 0.5, k.pt[1] * 0.5];
+    k.size *= 0.5;
+    k
+}
+
+/// Steps 3–6: the keypoints of the pyramid, in OpenCV's final order.
+pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
+    let cands = detect_candidates(pyr);
+    const CHUNK: usize = 256;
+    let slots: Vec<Mutex<Vec<CvKeypoint>>> = (0..cands.len().div_ceil(CHUNK)).map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(slots.len(), |u| {
+        let mut out = Vec::new();
+        let mut angles = Vec::new();
+        let mut scratch = SampleScratch::default();
+        for c in &cands[u * CHUNK..((u + 1) * CHUNK).min(cands.len())] {
+            orientations(pyr, c, &mut angles, &mut scratch);
+            out.extend(angles.iter().map(|&angle| CvKeypoint { angle, ..c.kp }));
+        }
+        *slots[u].lock().unwrap() = out;
+    });
+    let mut kps: Vec<CvKeypoint> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
+    // removeDuplicatedSorted.
+    kps.sort_by(opencv_order);
+    kps.dedup_by(|b, a| a.pt == b.pt && a.size == b.size && a.angle == b.angle);
+    kps.into_iter().map(halve).collect()
+}
+
+/// Steps 3–6 followed by greedy radius NMS (radius `> 0`) and the `limit` strongest (0 = all),
+/// with orientations computed only for the keypoints NMS would keep.
+///
+/// Equal to `radius_nms` + truncation on [`detect`]'s output: the copies of one extremum (one per
+/// orientation peak) share position and response, so NMS keeps the first of them in
+/// [`detect`]'s order — the smallest angle — and drops the others; an extremum without any peak
+/// produces no keypoint and so suppresses nothing. Visiting candidates in response order and
+/// asking for the orientations only of those about to be kept gives the same survivors.
+/// (tests/features_sift_opencv.rs checks the equality on photographs.)
+///
+/// The orientations are computed in parallel for the survivors of a first NMS pass that assumes
+/// every candidate has a peak (almost all do); the real pass then only looks them up, computing the
+/// few it still needs — the result depends only on the candidates, not on the threads.
+pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::core::error::Result<Vec<CvKeypoint>> {
+    let cands = detect_candidates(pyr);
+    let pts: Vec<[f32; 2]> = cands.iter().map(|c| halve(c.kp).pt).collect();
+    let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
+    // The smallest angle of each candidate's peaks (None: no peak), once known.
+    let smallest_angle = |i: usize, angles: &mut Vec<f32>, scratch: &mut SampleScratch| {
+        orientations(pyr, &cands[i], angles, scratch);
+        angles.iter().copied().min_by(f32::total_cmp)
+    };
+    let mut angle_of: Vec<Option<Option<f32>>> = vec![None; cands.len()];
+    let likely = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |_| true)?;
+    const CHUNK: usize = 64;
+    let slots: Vec<Mutex<Vec<Option<f32>>>> =
+        (0..likely.len().div_ceil(CHUNK)).map(|_| Mutex::new(Vec::new())).collect();
+    for_each_unit(slots.len(), |u| {
+        let (mut angles, mut scratch) = (Vec::new(), SampleScratch::default());
+        let found = likely[u * CHUNK..((u + 1) * CHUNK).min(likely.len())]
+            .iter()
+            .map(|&i| smallest_angle(i, &mut angles, &mut scratch))
+            .collect();
+        *slots[u].lock().unwrap() = found;
+    });
+    for (&i, a) in likely.iter().zip(slots.into_iter().flat_map(|s| s.into_inner().unwrap())) {
+        angle_of[i] = Some(a);
+    }
+    let (mut angles, mut scratch) = (Vec::new(), SampleScratch::default());
+    let keep = crate::features::nms::radius_nms_filtered(&pts, &resp, radius, limit, |i| {
+        let a = *angle_of[i].get_or_insert_with(|| smallest_angle(i, &mut angles, &mut scratch));
+        a.is_some()
+    })?;
+    Ok(keep.into_iter().map(|i| halve(CvKeypoint { angle: angle_of[i].flatten().unwrap(), ..cands[i].kp })).collect())
+}
+
+/// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).
+#[inline]
+fn is_extremum(v: f32, c: usize, r: usize, cur: &GrayImage, prev: &GrayImage, next: &GrayImage) -> bool {
+    let w = cur.width;
+    let idx = r * w + c;
+    let offs = [idx - w - 1, idx - w, idx - w + 1, idx - 1, idx + 1, idx + w - 1, idx + w, idx + w + 1];
+    if v > 0.0 {
+        offs.iter().all(|&i| v >= cur.pixels[i])
+            && v >= prev.pixels[idx]
+            && v >= next.pixels[idx]
+            && offs.iter().all(|&i| v >= prev.pixels[i] && v >= next.pixels[i])
+    } else if v < 0.0 {
+        offs.iter().all(|&i| v <= cur.pixels[i])
+            && v <= prev.pixels[idx]
+            && v <= next.pixels[idx]
+            && offs.iter().all(|&i| v <= prev.pixels[i] && v <= next.pixels[i])
+    } else {
+        false
+    }
+}
