@@ -215,7 +215,7 @@ fn library_errors_instead_of_panics() {
     }
 }
 
-/// The vectorised sample loops (`src/simd.rs`) give the same bits at every instruction-set level:
+/// The vectorised sample loops (`src/core/simd.rs`) give the same bits at every instruction-set level:
 /// `OPENGLUE_SIMD=baseline` / `avx2` force the narrower builds of the same code.
 #[test]
 fn extraction_is_bit_identical_at_every_simd_level() {

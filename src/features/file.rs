@@ -36,9 +36,12 @@ pub struct Features {
 }
 
 impl Features {
+    /// Number of keypoints `N`.
     pub fn len(&self) -> usize {
         self.keypoints.len()
     }
+
+    /// True when there are no keypoints.
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }

@@ -22,14 +22,20 @@ use crate::core::real::Real;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SideInfoMethod {
+    /// No geometry: the side information is the response alone.
     None,
+    /// `log s`.
     Scale,
+    /// `(sin θ, cos θ)`.
     Rotation,
+    /// `log s, sin θ, cos θ`.
     ScaleRotation,
+    /// `log s` and the four entries of `A / s`, row-major.
     Affine,
 }
 
 impl SideInfoMethod {
+    /// Every method, in the order of increasing encoder input width.
     pub const ALL: [SideInfoMethod; 5] = [
         SideInfoMethod::None,
         SideInfoMethod::Scale,
@@ -70,6 +76,7 @@ impl SideInfoMethod {
         }
     }
 
+    /// The method named `name` ([`SideInfoMethod::name`], any case); an unknown name is an [`Error::Config`].
     pub fn from_name(name: &str) -> Result<SideInfoMethod> {
         SideInfoMethod::ALL.into_iter().find(|m| m.name() == name.to_ascii_lowercase()).ok_or_else(|| {
             Error::Config(format!(
@@ -87,12 +94,6 @@ pub type Laf<T> = [[T; 3]; 2];
 pub fn laf_scale<T: Real>(laf: &Laf<T>) -> T {
     let det = laf[0][0] * laf[1][1] - laf[1][0] * laf[0][1] + T::of(1e-10);
     det.abs().sqrt()
-}
-
-/// The LAF centre `(x, y)` in pixels.
-#[inline]
-pub fn laf_center<T: Real>(laf: &Laf<T>) -> [T; 2] {
-    [laf[0][2], laf[1][2]]
 }
 
 /// kornia's orientation convention: `θ = atan2(a01, a00)` in radians.

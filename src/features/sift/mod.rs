@@ -29,7 +29,7 @@ pub mod opencv;
 pub mod pyramid;
 
 use crate::core::error::{Error, Result};
-pub use crate::core::image::GrayImage;
+use crate::core::image::GrayImage;
 use crate::features::file::Features;
 use crate::features::laf::laf_from_center_scale_ori;
 use crate::features::nms::order_by_response;
@@ -129,15 +129,14 @@ impl Default for SiftKorniaConfig {
 /// [0, 1] (other finite values are processed as they are).
 pub fn sift_kornia(image: &GrayImage, config: &SiftKorniaConfig) -> Result<Features> {
     image.validate("sift-kornia input image")?;
-    let plane = kornia::pyramid::GrayImage { width: image.width, height: image.height, pixels: image.pixels.clone() };
-    let (dets, slots) = kornia::detect(&plane, config.max_keypoints);
+    let (dets, slots) = kornia::detect(image, config.max_keypoints);
     let keep: Vec<usize> = if config.nms_diameter > 0 {
         kornia::detect::openglue_nms(&dets, slots, image.width, image.height, config.nms_diameter, config.max_keypoints)
     } else {
         (0..dets.len()).collect()
     };
     let upright: Vec<_> = keep.iter().map(|&i| dets[i].laf).collect();
-    let (lafs, descriptors) = kornia::orient_and_describe(&plane, &upright, config.rootsift);
+    let (lafs, descriptors) = kornia::orient_and_describe(image, &upright, config.rootsift);
     Ok(Features {
         keypoints: lafs.iter().map(|l| [l[0][2], l[1][2]]).collect(),
         lafs,

@@ -16,7 +16,7 @@
 //! `cvRound` is round-half-to-even. Blurs run in fixed row bands (64 rows), one work unit each, so
 //! results do not depend on the thread count.
 
-pub use crate::core::image::GrayImage;
+use crate::core::image::GrayImage;
 use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::simd::{max, min};
 

@@ -37,7 +37,8 @@
 //! and cut to `max_keypoints`.
 
 use crate::core::parallel::for_each_unit;
-use crate::features::sift::kornia::pyramid::{GrayImage, Octave};
+use crate::core::image::GrayImage;
+use crate::features::sift::kornia::pyramid::Octave;
 use crate::features::sift::pyramid::{block_extremes, screen_row};
 
 /// A refined scale-space candidate in octave coordinates.

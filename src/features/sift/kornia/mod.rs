@@ -15,7 +15,7 @@
 //! **Input**: a grey image with values in [0, 1], `(H, W)` row-major f32. OpenGlue's datasets make
 //! it as `cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2GRAY) / 255.` (8-bit grey from OpenCV's
 //! fixed-point BT.601 weights, divided in f64, cast to f32); the CLI does the same
-//! (`image_io::decode_gray_opencv`, then `/ 255`). kornia's own `rgb_to_grayscale` (used by
+//! (`io::image::decode_gray_opencv`, then `/ 255`, as `pipeline::Extractor` does). kornia's own `rgb_to_grayscale` (used by
 //! `LAFDescriptor` only for 3-channel input, never here) weighs `0.299 R + 0.587 G + 0.114 B` for
 //! float images (`r·w_r`, then two `addcmul`), and for uint8 OpenCV's
 //! `(9798 R + 19235 G + 3735 B + 2¹⁴) >> 15`.
@@ -54,7 +54,8 @@ pub mod sort;
 
 use crate::core::parallel::{for_each_unit, SharedMut};
 use detect::{candidate_laf, octave_candidates, rank, Detection};
-use pyramid::{GrayImage, ScaleSpace};
+use crate::core::image::GrayImage;
+use pyramid::ScaleSpace;
 
 /// kornia's detection (`ScaleSpaceDetector.detect`, before orientation): up to `num_features`
 /// detections by decreasing response (0 = all), and the number of output slots kornia fills

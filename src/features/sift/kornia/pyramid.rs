@@ -46,7 +46,8 @@
 use crate::core::parallel::{for_each_unit, SharedMut};
 #[cfg(target_arch = "x86_64")]
 use crate::core::simd::{self, Level};
-pub use crate::features::sift::pyramid::{reflect101, GrayImage};
+pub use crate::features::sift::pyramid::reflect101;
+use crate::core::image::GrayImage;
 
 /// Levels per octave over which the blur doubles (`n_levels`).
 pub const N_LEVELS: usize = 3;

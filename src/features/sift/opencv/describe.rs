@@ -2,7 +2,7 @@
 
 use super::{fast_atan2_deg, round_f32, CvKeypoint, Pyramid, SampleScratch, LANES, LANE_INDEX};
 use crate::core::parallel::for_each_unit;
-use crate::features::sift::pyramid::GrayImage;
+use crate::core::image::GrayImage;
 
 const DESCR_WIDTH: usize = 4;
 const DESCR_HIST_BINS: usize = 8;

@@ -54,8 +54,8 @@ pub use orient::orientations;
 
 use super::pyramid::{
     cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool,
-    GrayImage,
 };
+use crate::core::image::GrayImage;
 
 const N_LAYERS: usize = 3;
 const SIGMA: f32 = 1.6;

@@ -3,7 +3,7 @@
 
 use super::detect::Candidate;
 use super::{fast_atan2_deg, round_f32, Pyramid, SampleScratch, LANES, LANE_INDEX};
-use crate::features::sift::pyramid::GrayImage;
+use crate::core::image::GrayImage;
 
 const ORI_HIST_BINS: usize = 36;
 const ORI_SIG_FCTR: f32 = 1.5;
