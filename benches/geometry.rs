@@ -1,6 +1,5 @@
 //! Two-view geometry micro-benchmark (`cargo bench --bench geometry`): the 5-point solver
-//! (allocation-free with fallback, its RANSAC variant, and the action-matrix reference) on random
-//! exact minimal samples, and
+//! (allocation-free with fallback, and its RANSAC variant) on random exact minimal samples, and
 //! `magsac::estimate` for E, F and H on a synthetic scene (300 matches, 30% outliers, 0.8 px noise).
 //! Prints the median of 5 repetitions per item, in microseconds per call.
 
@@ -64,15 +63,6 @@ fn main() {
         i += 1;
         black_box(solvers::essential_5pt(a, b).unwrap());
     });
-    let reference = if solver_only {
-        f64::NAN
-    } else {
-        median_us(5, 500, || {
-            let (a, b) = &samples[i % samples.len()];
-            i += 1;
-            black_box(solvers::essential_5pt_reference(a, b).unwrap());
-        })
-    };
     // The RANSAC variant (Sturm roots, no near-double candidates or fallback).
     let minimal: Vec<([Point; 5], [Point; 5])> =
         samples.iter().map(|(a, b)| (std::array::from_fn(|k| a[k]), std::array::from_fn(|k| b[k]))).collect();
@@ -82,10 +72,7 @@ fn main() {
         let mut out = [[[0.0; 3]; 3]; 10];
         black_box(fivept::essential_5pt_minimal(a, b, false, &mut out));
     });
-    println!(
-        "5-point solver: allocation-free {fast:.2} µs, RANSAC variant {ransac:.2} µs, action-matrix reference {reference:.2} µs ({:.1}x)",
-        reference / fast
-    );
+    println!("5-point solver: allocation-free {fast:.2} µs, RANSAC variant {ransac:.2} µs");
 
     if solver_only {
         return;

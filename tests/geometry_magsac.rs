@@ -51,14 +51,10 @@ fn angle_deg(r: &Mat3, s: &Mat3) -> f64 {
     (((d[0][0] + d[1][1] + d[2][2]) - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
+/// The values of the incomplete gamma functions behind the loss are unit tests of
+/// `geometry::magsac` (the functions are internal).
 #[test]
-fn incomplete_gamma_values() {
-    // Constants of danini/magsac for k = 3.64, ν = 4.
-    let x = 3.64f64 * 3.64 / 2.0;
-    assert!((magsac::upper_gamma(1.5, x) - 0.0036572608340910764).abs() < 1e-12);
-    assert!((magsac::lower_gamma(2.5, x) - 1.3012265540498875).abs() < 1e-12);
-    assert!((magsac::chi_quantile(4.0, 0.99).powi(2) - 13.276704135987622).abs() < 1e-9);
-    assert!((magsac::gamma_p(1.0, 2.0) - (1.0 - (-2.0f64).exp())).abs() < 1e-14);
+fn loss_is_continuous_and_increasing() {
     // loss is continuous at τ and increasing
     let l = magsac::MagsacLoss::new(2.0);
     assert!((l.loss(2.0) - l.loss(2.0 + 1e-9)).abs() < 1e-6);
@@ -224,7 +220,8 @@ fn samplers_are_valid_and_reproducible() {
 /// subset of the correspondences.
 #[test]
 fn refinement_never_increases_cost() {
-    use openglue::geometry::{pose, refine};
+    use openglue::geometry::magsac::refine;
+    use openglue::geometry::pose;
     for seed in 0..40u64 {
         let s = scene(100 + seed, 120, 0.3, 1.0);
         let ki = linalg::inverse(&s.k).unwrap();

@@ -178,38 +178,6 @@ proptest! {
         prop_assert!(dist_projective(&svd[0], &normal[0]) < 1e-8, "noisy: {}", dist_projective(&svd[0], &normal[0]));
     }
 
-    /// Cyclic Jacobi on a random symmetric 9×9 matrix: `A v_k = λ_k v_k` to 1e-12 (relative to ‖A‖),
-    /// orthonormal eigenvectors, eigenvalues increasing and summing to the trace.
-    #[test]
-    fn symmetric_eigen_decomposes(seed in any::<u64>()) {
-        let mut rng = SplitMix64(seed);
-        let mut a = [[0.0f64; 9]; 9];
-        for p in 0..9 {
-            for q in p..9 {
-                a[p][q] = rng.range(-1.0, 1.0);
-                a[q][p] = a[p][q];
-            }
-        }
-        let (vals, vecs) = linalg::sym_eigen(&a);
-        let norm = a.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-        for k in 0..9 {
-            for r in 0..9 {
-                let av: f64 = (0..9).map(|c| a[r][c] * vecs[c][k]).sum();
-                prop_assert!((av - vals[k] * vecs[r][k]).abs() < 1e-12 * norm);
-            }
-            for l in 0..9 {
-                let d: f64 = (0..9).map(|r| vecs[r][k] * vecs[r][l]).sum();
-                let expect = if k == l { 1.0 } else { 0.0 };
-                prop_assert!((d - expect).abs() < 1e-12);
-            }
-            if k > 0 {
-                prop_assert!(vals[k] >= vals[k - 1]);
-            }
-        }
-        let trace: f64 = (0..9).map(|i| a[i][i]).sum();
-        prop_assert!((vals.iter().sum::<f64>() - trace).abs() < 1e-12 * norm);
-    }
-
     /// The closed-form 4-point homography reproduces the true H from exact data: the matrix to
     /// 1e-9 (projective distance), the transfer residual of 20 other points below 1e-9 (relative to
     /// the image size), and agrees with the SVD-based DLT.
@@ -329,7 +297,8 @@ proptest! {
 }
 
 // The 5-point tests use a fixed proptest seed: a few random samples in 10⁵ are ill-conditioned
-// enough to miss the true E (see `five_point_recovery_rate`), which must not make CI flaky.
+// enough to miss the true E (see `five_point_recovery_rate` in `geometry::solvers`), which must not
+// make CI flaky.
 proptest! {
     #![proptest_config(ProptestConfig {
         cases: 512,
@@ -350,38 +319,6 @@ proptest! {
         }
         let best = nearest(&sols, &e_true);
         prop_assert!(best < 1e-7, "best {best}");
-    }
-
-    /// The allocation-free solver: every solution satisfies the 5 constraints and the essential
-    /// constraints to 1e-9, the true E is among them, and the solution set is the action-matrix
-    /// reference's (each real solution of one is within 1e-6 of one of the other's, except for
-    /// ill-conditioned roots, which both may report or miss).
-    #[test]
-    fn five_point_fast_matches_reference(seed in any::<u64>()) {
-        let (r, t, a, b) = scene(seed, 5);
-        let e_true = pose::essential_from_rt(&r, &t);
-        let fast = solvers::essential_5pt(&a, &b).unwrap();
-        let reference = solvers::essential_5pt_reference(&a, &b).unwrap();
-        for e in &fast {
-            for i in 0..5 {
-                prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
-            }
-            prop_assert!(linalg::det(e).abs() < 1e-9);
-            let eet = linalg::mul(e, &linalg::transpose(e));
-            let tr = eet[0][0] + eet[1][1] + eet[2][2];
-            let c = linalg::mul(&eet, e);
-            for i in 0..3 {
-                for j in 0..3 {
-                    prop_assert!((2.0 * c[i][j] - tr * e[i][j]).abs() < 1e-9);
-                }
-            }
-        }
-        let best = nearest(&fast, &e_true);
-        prop_assert!(best < 1e-7, "best {best}");
-        let unmatched_fast = fast.iter().filter(|e| nearest(&reference, e) > 1e-6).count();
-        let unmatched_ref = reference.iter().filter(|e| nearest(&fast, e) > 1e-6).count();
-        prop_assert!(unmatched_fast <= 1 && unmatched_ref <= 1,
-            "fast {} vs reference {} solutions, {unmatched_fast}/{unmatched_ref} unmatched", fast.len(), reference.len());
     }
 }
 
@@ -429,22 +366,6 @@ fn homography_decomposition_degenerate_inputs() {
     assert_eq!(pose::plane_front_fraction(&[-1.0, 0.0, 0.0], &pts), 0.75);
 }
 
-/// On 20 000 seeded exact samples the allocation-free solver misses the true E (no solution
-/// within 1e-7) at most as often as the action-matrix reference, and at most twice.
-#[test]
-fn five_point_recovery_rate() {
-    let (mut fast_missed, mut ref_missed) = (0, 0);
-    for seed in 0..20_000u64 {
-        let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
-        let e_true = pose::essential_from_rt(&r, &t);
-        let missed = |sols: Vec<Mat3>| usize::from(nearest(&sols, &e_true) >= 1e-7);
-        fast_missed += missed(solvers::essential_5pt(&a, &b).unwrap());
-        ref_missed += missed(solvers::essential_5pt_reference(&a, &b).unwrap());
-    }
-    println!("missed: fast {fast_missed}, reference {ref_missed} of 20000");
-    assert!(fast_missed <= 2 && fast_missed <= ref_missed, "fast {fast_missed}, reference {ref_missed}");
-}
-
 #[test]
 fn degenerate_inputs_give_errors_or_no_model() {
     let p: Vec<Point> = vec![[1.0, 2.0]; 8];
@@ -474,90 +395,6 @@ fn degenerate_inputs_give_errors_or_no_model() {
     assert!(solvers::fundamental_8pt(&q, &p, None).is_err());
     assert!(solvers::essential_5pt(&q[..4], &p[..4]).is_err());
     assert!(solvers::fundamental_7pt(&q, &p).is_err());
-}
-
-/// Ascending coefficients of `∏ (z − rᵢ) · ∏ (z² − 2 aⱼ z + aⱼ² + bⱼ²)` (real roots `rᵢ`, complex
-/// pairs `aⱼ ± i bⱼ`), scaled by `s`.
-fn poly_from_roots(real: &[f64], complex: &[(f64, f64)], s: f64) -> Vec<f64> {
-    let mut c = vec![s];
-    let mul = |c: &Vec<f64>, f: &[f64]| {
-        let mut o = vec![0.0; c.len() + f.len() - 1];
-        for (i, a) in c.iter().enumerate() {
-            for (j, b) in f.iter().enumerate() {
-                o[i + j] += a * b;
-            }
-        }
-        o
-    };
-    for &r in real {
-        c = mul(&c, &[-r, 1.0]);
-    }
-    for &(a, b) in complex {
-        c = mul(&c, &[a * a + b * b, -2.0 * a, 1.0]);
-    }
-    c
-}
-
-/// The Sturm root finder finds every real root of degree-2..10 polynomials with well-separated
-/// roots (moduli 1e-3..1e3, complex pairs mixed in) to 1e-6 relative (the conditioning of the
-/// rounded coefficients), none spurious, and the same roots as the derivative-bracketing finder to
-/// 1e-9 relative.
-#[test]
-fn sturm_roots_match_known_roots() {
-    use openglue::geometry::poly;
-    let mut rng = SplitMix64(77);
-    for case in 0..5000 {
-        let deg = 2 + case % 9;
-        let n_complex = rng.range(0.0, (deg / 2) as f64 + 0.999) as usize;
-        let n_real = deg - 2 * n_complex;
-        let mag = |rng: &mut SplitMix64| {
-            let m = 10f64.powf(rng.range(-3.0, 3.0));
-            if rng.range(0.0, 1.0) < 0.5 {
-                -m
-            } else {
-                m
-            }
-        };
-        let mut real: Vec<f64> = Vec::new();
-        while real.len() < n_real {
-            let r = mag(&mut rng);
-            if real.iter().all(|q| (q - r).abs() > 1e-2 * q.abs().max(r.abs())) {
-                real.push(r);
-            }
-        }
-        let complex: Vec<(f64, f64)> =
-            (0..n_complex).map(|_| (mag(&mut rng), rng.range(0.1, 1.0) * 10f64.powf(rng.range(-2.0, 2.0)))).collect();
-        let c = poly_from_roots(&real, &complex, 10f64.powf(rng.range(-5.0, 5.0)));
-        let mut out = [0.0; 2 * poly::MAX_DEGREE];
-        let n = poly::real_roots_sturm(&c, &mut out);
-        let mut old = [0.0; 2 * poly::MAX_DEGREE];
-        let n_old = poly::real_roots(&c, &mut old);
-        let found = &out[..n];
-        assert!(found.windows(2).all(|w| w[0] <= w[1]), "case {case}: not increasing {found:?}");
-        for r in &real {
-            assert!(
-                found.iter().any(|f| (f - r).abs() <= 1e-6 * r.abs()),
-                "case {case}: root {r} missed, found {found:?} (real {real:?}, complex {complex:?})"
-            );
-        }
-        assert_eq!(n, n_real, "case {case}: {found:?} vs {real:?}");
-        assert_eq!(n, n_old, "case {case}: sturm {found:?}, bracketing {:?}", &old[..n_old]);
-        for o in &old[..n_old] {
-            assert!(found.iter().any(|f| (f - o).abs() <= 1e-9 * o.abs()), "case {case}: {o} vs {found:?}");
-        }
-    }
-    // Degenerate inputs: zero, constant, linear, a zero root, a double root.
-    let mut out = [0.0; 2 * poly::MAX_DEGREE];
-    assert_eq!(poly::real_roots_sturm(&[0.0; 11], &mut out), 0);
-    assert_eq!(poly::real_roots_sturm(&[3.0], &mut out), 0);
-    assert_eq!(poly::real_roots_sturm(&[2.0, -4.0], &mut out), 1);
-    assert!((out[0] - 0.5).abs() < 1e-15);
-    assert_eq!(poly::real_roots_sturm(&[0.0, -1.0, 0.0, 1.0], &mut out), 3); // z³ − z
-    let mut r = out[..3].to_vec();
-    r.sort_by(f64::total_cmp);
-    assert!((r[0] + 1.0).abs() < 1e-14 && r[1].abs() < 1e-14 && (r[2] - 1.0).abs() < 1e-14, "{r:?}");
-    let n = poly::real_roots_sturm(&poly_from_roots(&[2.0, 2.0, -1.0], &[], 1.0), &mut out);
-    assert!(out[..n].iter().any(|v| (v + 1.0).abs() < 1e-12), "{:?}", &out[..n]);
 }
 
 /// The RANSAC variant of the 5-point solver (Sturm roots, no near-double candidates, no

@@ -1,16 +1,23 @@
-//! Small dense linear algebra for two-view geometry (f64).
+//! Small dense linear algebra for two-view geometry (f64): the point and matrix types every
+//! submodule uses, 3×3 helpers, and (crate-internal) SVD, null spaces, linear solves and a
+//! symmetric eigensolver for the least-squares fits.
 //!
 //! 3×3 matrices are row-major `[[f64; 3]; 3]` (`m[row][col]`). Null spaces and singular value
-//! decompositions go through faer (`faer::Mat::svd`), run sequentially (faer is built without
+//! decompositions go through faer (`faer::Mat::thin_svd`), run sequentially (faer is built without
 //! rayon), so results are deterministic.
 
 use crate::{Error, Result};
 
+/// 2D point `[x, y]`: pixels (x right, y down) or calibrated coordinates, as each function says.
+pub type Point = [f64; 2];
+
 /// Row-major 3×3 matrix, `m[row][col]`.
 pub type Mat3 = [[f64; 3]; 3];
 
+/// The 3×3 identity.
 pub const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
+/// Matrix product `a b`.
 pub fn mul(a: &Mat3, b: &Mat3) -> Mat3 {
     let mut c = [[0.0; 3]; 3];
     for i in 0..3 {
@@ -21,6 +28,7 @@ pub fn mul(a: &Mat3, b: &Mat3) -> Mat3 {
     c
 }
 
+/// Transpose `aᵀ`.
 pub fn transpose(a: &Mat3) -> Mat3 {
     let mut t = [[0.0; 3]; 3];
     for i in 0..3 {
@@ -31,6 +39,7 @@ pub fn transpose(a: &Mat3) -> Mat3 {
     t
 }
 
+/// Matrix–vector product `a v`.
 pub fn mul_vec(a: &Mat3, v: &[f64; 3]) -> [f64; 3] {
     [
         a[0][0] * v[0] + a[0][1] * v[1] + a[0][2] * v[2],
@@ -39,6 +48,7 @@ pub fn mul_vec(a: &Mat3, v: &[f64; 3]) -> [f64; 3] {
     ]
 }
 
+/// Determinant (cofactor expansion along the first row).
 pub fn det(a: &Mat3) -> f64 {
     a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
         + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
@@ -79,6 +89,7 @@ pub fn skew(t: &[f64; 3]) -> Mat3 {
     [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]
 }
 
+/// `s a`.
 pub fn scale(a: &Mat3, s: f64) -> Mat3 {
     let mut r = *a;
     r.iter_mut().flatten().for_each(|v| *v *= s);
@@ -106,35 +117,34 @@ pub fn normalize_projective(a: &Mat3) -> Option<Mat3> {
     Some(scale(a, big.signum() / n))
 }
 
+/// The 3×3 matrix of the first 9 entries of `v`, row-major (panics when `v` is shorter).
 pub fn from_row_major(v: &[f64]) -> Mat3 {
     [[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]]
 }
 
+/// Cross product `a × b`.
 pub fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
+/// Dot product `a · b`.
 pub fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Thin SVD of an `n × c` row-major matrix (`rows.len() == n`, each row of length `c`).
-/// Returns `(U (max(n,c)×c), singular values (c, non-increasing), V (c×c))` as row-major vectors
-/// of rows. Fewer rows than columns are padded with zero rows (this does not change V's null space).
-/// Thin: the left singular vectors of the zero singular values beyond `c` are not computed (for the
-/// tall systems of the DLT fits, `n = 2 × correspondences`, the full `n × n` U would dominate the cost).
-pub fn svd_rows<R: AsRef<[f64]>>(rows: &[R], c: usize) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
-    svd_impl(rows, c, true)
-}
-
-/// The singular values and V of [`svd_rows`], without copying out U (the least-squares fits need
+/// The singular values and V of [`svd_impl`], without copying out U (the least-squares fits need
 /// only the right singular vectors).
-pub fn svd_right<R: AsRef<[f64]>>(rows: &[R], c: usize) -> Result<(Vec<f64>, Vec<Vec<f64>>)> {
+pub(crate) fn svd_right<R: AsRef<[f64]>>(rows: &[R], c: usize) -> Result<(Vec<f64>, Vec<Vec<f64>>)> {
     let (_, s, v) = svd_impl(rows, c, false)?;
     Ok((s, v))
 }
 
-/// [`svd_rows`]; U is returned empty unless `want_u`.
+/// Thin SVD of an `n × c` row-major matrix (`rows.len() == n`, each row of length `c`).
+/// Returns `(U (max(n,c)×c), singular values (c, non-increasing), V (c×c))` as row-major vectors
+/// of rows, U empty unless `want_u`. Fewer rows than columns are padded with zero rows (this does
+/// not change V's null space). Thin: the left singular vectors of the zero singular values beyond
+/// `c` are not computed (for the tall systems of the DLT fits, `n = 2 × correspondences`, the full
+/// `n × n` U would dominate the cost).
 fn svd_impl<R: AsRef<[f64]>>(rows: &[R], c: usize, want_u: bool) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<Vec<f64>>)> {
     let n = rows.len().max(c);
     let m = faer::Mat::<f64>::from_fn(n, c, |i, j| if i < rows.len() { rows[i].as_ref()[j] } else { 0.0 });
@@ -153,15 +163,15 @@ fn svd_impl<R: AsRef<[f64]>>(rows: &[R], c: usize, want_u: bool) -> Result<(Vec<
 
 /// The `k` right singular vectors of the smallest singular values of an `n × c` matrix, ordered
 /// from the smallest singular value's vector (index 0) upwards. Each has length `c` and unit norm.
-pub fn null_space<R: AsRef<[f64]>>(rows: &[R], c: usize, k: usize) -> Result<Vec<Vec<f64>>> {
+pub(crate) fn null_space<R: AsRef<[f64]>>(rows: &[R], c: usize, k: usize) -> Result<Vec<Vec<f64>>> {
     let (_, v) = svd_right(rows, c)?;
     Ok((0..k).map(|i| (0..c).map(|r| v[r][c - 1 - i]).collect()).collect())
 }
 
 /// SVD of a 3×3 matrix: `a = U diag(s) Vᵀ`, `s` non-increasing.
-pub fn svd3(a: &Mat3) -> Result<(Mat3, [f64; 3], Mat3)> {
+pub(crate) fn svd3(a: &Mat3) -> Result<(Mat3, [f64; 3], Mat3)> {
     let rows: Vec<Vec<f64>> = a.iter().map(|r| r.to_vec()).collect();
-    let (u, s, v) = svd_rows(&rows, 3)?;
+    let (u, s, v) = svd_impl(&rows, 3, true)?;
     let to =
         |m: &Vec<Vec<f64>>| [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]];
     Ok((to(&u), [s[0], s[1], s[2]], to(&v)))
@@ -170,7 +180,7 @@ pub fn svd3(a: &Mat3) -> Result<(Mat3, [f64; 3], Mat3)> {
 /// Solves the square system `a x = b` (`a` row-major `n × n`, `b` with `m` right-hand sides as
 /// `n × m` row-major) by Gaussian elimination with partial pivoting. `None` when a pivot is below
 /// `1e-14 · max|a|` (numerically singular).
-pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>> {
+pub(crate) fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>> {
     let n = a.len();
     let amax = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
     if !(amax.is_finite() && amax > 0.0) {
@@ -211,7 +221,7 @@ pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>
 /// costs more than the arithmetic). Returns the eigenvalues in increasing order and the matrix whose
 /// column `k` is the unit eigenvector of eigenvalue `k`. Sweeps stop when the off-diagonal part is
 /// below `1e-15` of the Frobenius norm (at most 30 sweeps; cyclic Jacobi converges quadratically).
-pub fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N]) {
+pub(crate) fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N]) {
     let mut a = *a;
     let mut v = [[0.0f64; N]; N];
     for (i, row) in v.iter_mut().enumerate() {
@@ -267,4 +277,47 @@ pub fn sym_eigen<const N: usize>(a: &[[f64; N]; N]) -> ([f64; N], [[f64; N]; N])
         }
     }
     (vals, vecs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::SplitMix64;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// Cyclic Jacobi on a random symmetric 9×9 matrix: `A v_k = λ_k v_k` to 1e-12 (relative to ‖A‖),
+        /// orthonormal eigenvectors, eigenvalues increasing and summing to the trace.
+        #[test]
+        fn symmetric_eigen_decomposes(seed in any::<u64>()) {
+            let mut rng = SplitMix64(seed);
+            let mut a = [[0.0f64; 9]; 9];
+            for p in 0..9 {
+                for q in p..9 {
+                    a[p][q] = rng.range(-1.0, 1.0);
+                    a[q][p] = a[p][q];
+                }
+            }
+            let (vals, vecs) = sym_eigen(&a);
+            let norm = a.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
+            for k in 0..9 {
+                for r in 0..9 {
+                    let av: f64 = (0..9).map(|c| a[r][c] * vecs[c][k]).sum();
+                    prop_assert!((av - vals[k] * vecs[r][k]).abs() < 1e-12 * norm);
+                }
+                for l in 0..9 {
+                    let d: f64 = (0..9).map(|r| vecs[r][k] * vecs[r][l]).sum();
+                    let expect = if k == l { 1.0 } else { 0.0 };
+                    prop_assert!((d - expect).abs() < 1e-12);
+                }
+                if k > 0 {
+                    prop_assert!(vals[k] >= vals[k - 1]);
+                }
+            }
+            let trace: f64 = (0..9).map(|i| a[i][i]).sum();
+            prop_assert!((vals.iter().sum::<f64>() - trace).abs() < 1e-12 * norm);
+        }
+    }
 }

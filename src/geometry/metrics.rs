@@ -7,7 +7,8 @@
 //!   Sampson `e² / (l₁² + l₂² + l'₁² + l'₂²)` (∞ when the denominator is 0); squared by default,
 //!   the square root otherwise.
 //! - Precision and matching score (OpenGlue `AccuracyUsingEpipolarDist`): matched keypoints are
-//!   normalised with their intrinsics, `((x − cx)/fx, (y − cy)/fy)`; a match is correct when the
+//!   normalised with their intrinsics, `K⁻¹ x̃` (OpenGlue's `((x − cx)/fx, (y − cy)/fy)` for a K
+//!   without skew, up to rounding); a match is correct when the
 //!   *squared* symmetric epipolar distance w.r.t. the ground-truth `E = [t]ₓ R` is `< 5e-4`;
 //!   precision = correct / matches, matching score = correct / detected keypoints in image 0; both 0
 //!   without matches.
@@ -21,8 +22,9 @@
 //!   of pairs with pose error (the maximum of rotation and translation errors) `< τ`, `≤ 10` at
 //!   `τ = 10` (the closed last bin of the challenge's histogram).
 
-use super::linalg::{self, Mat3};
-use super::solvers::Point;
+use super::epipolar::{self, EpipolarTerms};
+use super::linalg::{self, Mat3, Point};
+use super::pose;
 use crate::{Error, Result};
 
 fn check(x0: &[Point], x1: &[Point]) -> Result<()> {
@@ -32,21 +34,13 @@ fn check(x0: &[Point], x1: &[Point]) -> Result<()> {
     Ok(())
 }
 
-/// The algebraic error `e = x̃1ᵀ F x̃0`, the epipolar line `l = F x̃0` in image 1 and `lt = Fᵀ x̃1`
-/// in image 0.
-fn epipolar_terms(f: &Mat3, a: &Point, b: &Point) -> (f64, [f64; 3], [f64; 3]) {
-    let l = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
-    let lt = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
-    (b[0] * l[0] + b[1] * l[1] + l[2], l, lt)
-}
-
 /// Symmetric epipolar distance per correspondence (kornia `symmetrical_epipolar_distance`).
 /// `x0` are kornia's `pts1`, `x1` its `pts2`; `f` maps `x̃1ᵀ F x̃0 = 0`. Shape: `N` → `N`.
 pub fn symmetric_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared: bool) -> Result<Vec<f64>> {
     check(x0, x1)?;
     Ok((0..x0.len())
         .map(|i| {
-            let (e, l, lt) = epipolar_terms(f, &x0[i], &x1[i]);
+            let EpipolarTerms { e, l, lt } = EpipolarTerms::new(f, &x0[i], &x1[i]);
             let (n1, n2) = (l[0] * l[0] + l[1] * l[1], lt[0] * lt[0] + lt[1] * lt[1]);
             let d = if n1 == 0.0 || n2 == 0.0 { f64::INFINITY } else { e * e * (1.0 / n1 + 1.0 / n2) };
             if squared {
@@ -58,14 +52,14 @@ pub fn symmetric_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared
         .collect())
 }
 
-/// Sampson epipolar distance per correspondence (kornia `sampson_epipolar_distance`). Shape `N` → `N`.
+/// Sampson epipolar distance per correspondence (kornia `sampson_epipolar_distance`): the squared
+/// distance, or its square root (kornia's order, which can differ in the last bit from the
+/// estimator's [`super::magsac::sampson`]). Shape `N` → `N`.
 pub fn sampson_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared: bool) -> Result<Vec<f64>> {
     check(x0, x1)?;
     Ok((0..x0.len())
         .map(|i| {
-            let (e, l, lt) = epipolar_terms(f, &x0[i], &x1[i]);
-            let den = l[0] * l[0] + l[1] * l[1] + lt[0] * lt[0] + lt[1] * lt[1];
-            let d = if den == 0.0 { f64::INFINITY } else { e * e / den };
+            let d = EpipolarTerms::new(f, &x0[i], &x1[i]).sampson_sq();
             if squared {
                 d
             } else {
@@ -80,8 +74,7 @@ pub fn sampson_epipolar_distance(x0: &[Point], x1: &[Point], f: &Mat3, squared: 
 pub fn essential_from_rt_pair(r1: &Mat3, t1: &[f64; 3], r2: &Mat3, t2: &[f64; 3]) -> Mat3 {
     let r = linalg::mul(r2, &linalg::transpose(r1));
     let rt = linalg::mul_vec(&r, t1);
-    let t = [t2[0] - rt[0], t2[1] - rt[1], t2[2] - rt[2]];
-    linalg::mul(&linalg::skew(&t), &r)
+    pose::essential_from_rt(&r, &[t2[0] - rt[0], t2[1] - rt[1], t2[2] - rt[2]])
 }
 
 /// kornia `essential_from_fundamental`: `E = K1ᵀ F K0` (kornia's K1, K2 are this crate's K0, K1).
@@ -94,17 +87,21 @@ pub fn fundamental_from_essential(e: &Mat3, k0: &Mat3, k1: &Mat3) -> Result<Mat3
     let (Some(k0i), Some(k1i)) = (linalg::inverse(k0), linalg::inverse(k1)) else {
         return Err(Error::invalid("intrinsics", "K0 or K1 is singular"));
     };
-    Ok(linalg::mul(&linalg::mul(&linalg::transpose(&k1i), e), &k0i))
+    Ok(epipolar::fundamental_from_essential_inv(e, &k0i, &k1i))
 }
 
-/// OpenGlue `normalize_with_intrinsics`: `((x − cx)/fx, (y − cy)/fy)` with `K = [[fx, ·, cx], [·, fy, cy], …]`.
-pub fn normalize_with_intrinsics(p: &[Point], k: &Mat3) -> Vec<Point> {
-    p.iter().map(|q| [(q[0] - k[0][2]) / k[0][0], (q[1] - k[1][2]) / k[1][1]]).collect()
+/// OpenGlue `normalize_with_intrinsics`: the calibrated coordinates `K⁻¹ [x, y, 1]ᵀ`
+/// (dehomogenised) of pixel points, as MAGSAC++ computes them; for `K = [[fx, 0, cx], [0, fy, cy],
+/// [0, 0, 1]]` this is OpenGlue's `((x − cx)/fx, (y − cy)/fy)` up to rounding. Shape `N` → `N`; an
+/// error for a singular K.
+pub fn normalize_with_intrinsics(p: &[Point], k: &Mat3) -> Result<Vec<Point>> {
+    let Some(ki) = linalg::inverse(k) else { return Err(Error::invalid("intrinsics", "K is singular")) };
+    Ok(p.iter().map(|q| epipolar::calibrate(&ki, q)).collect())
 }
 
 /// OpenGlue precision and matching score at `threshold` (the paper: 5e-4) for matched keypoints in
 /// pixels, the ground truth `X1 = R X0 + t`, and `num_detected` keypoints of image 0.
-/// Returns `(precision, matching_score)`.
+/// Returns `(precision, matching_score)`; an error for a singular K.
 pub fn precision_matching_score(
     m0: &[Point],
     m1: &[Point],
@@ -119,9 +116,13 @@ pub fn precision_matching_score(
     if m0.is_empty() {
         return Ok((0.0, 0.0));
     }
-    let e = linalg::mul(&linalg::skew(t), r);
-    let d =
-        symmetric_epipolar_distance(&normalize_with_intrinsics(m0, k0), &normalize_with_intrinsics(m1, k1), &e, true)?;
+    let e = pose::essential_from_rt(r, t);
+    let d = symmetric_epipolar_distance(
+        &normalize_with_intrinsics(m0, k0)?,
+        &normalize_with_intrinsics(m1, k1)?,
+        &e,
+        true,
+    )?;
     let correct = d.iter().filter(|v| **v < threshold).count() as f64;
     Ok((correct / m0.len() as f64, correct / num_detected as f64))
 }

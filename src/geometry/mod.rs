@@ -7,12 +7,24 @@
 //! - the essential matrix maps calibrated points, `x̃1ᵀ E x̃0 = 0`; the fundamental matrix pixels,
 //!   `x̃1ᵀ F x̃0 = 0`, `F = K1⁻ᵀ E K0⁻¹`; the homography `x̃1 ∼ H x̃0`;
 //! - poses: `X1 = R X0 + t`, `E = [t]ₓ R`;
-//! - 3×3 matrices are row-major [`linalg::Mat3`]; angles are radians unless a name ends in `_deg`;
+//! - points are [`linalg::Point`] `[x, y]`, 3×3 matrices row-major [`linalg::Mat3`]; angles are
+//!   radians unless a name ends in `_deg`;
 //! - everything is f64 and deterministic (no threads; seeded [`crate::core::rng::SplitMix64`]).
 //!
-//! Submodules: [`linalg`] (3×3 helpers, faer SVD/eigen), [`solvers`] (5-point essential, 7/8-point
-//! fundamental, DLT homography, weighted non-minimal fits, Hartley normalisation), [`pose`]
-//! (E → R, t with cheirality, homography decomposition), [`sampler`] (uniform, PROSAC), [`magsac`] (MAGSAC++ estimators), [`metrics`] (epipolar distances, precision, pose error, AUC, mAA).
+//! Submodules, each depending only on those listed before it:
+//! - [`linalg`]: the point and 3×3 matrix types and helpers; faer SVD, null spaces, solves and a
+//!   Jacobi eigensolver for the least-squares fits;
+//! - `poly` (internal): real roots of univariate polynomials (derivative bracketing, Sturm);
+//! - [`fivept`]: the allocation-free 5-point essential solver, with its action-matrix fallback;
+//! - [`solvers`]: the checked minimal and non-minimal solvers — 5-point essential, 7/8-point
+//!   fundamental, DLT and closed-form 4-point homography, weighted fits, Hartley normalisation;
+//! - [`pose`]: `E = [t]ₓ R`, E → (R, t) with cheirality, triangulation, homography decomposition;
+//! - `epipolar` (internal): the calibration matrix, `K⁻¹ x̃`, `F = K1⁻ᵀ E K0⁻¹` and the epipolar
+//!   terms behind the Sampson and symmetric distances, shared by the estimators and the metrics;
+//! - [`sampler`]: uniform and PROSAC minimal samples;
+//! - [`magsac`]: the MAGSAC++ loss, the refinement of E on the essential manifold
+//!   ([`magsac::refine`]) and the estimator [`magsac::estimate`] for E, F and H;
+//! - [`metrics`]: epipolar distances, precision and matching score, pose error, pose AUC, mAA.
 
 // Index loops mirror the formulas; `!(a > b)` comparisons are deliberate (they reject NaN).
 #![allow(
@@ -21,13 +33,14 @@
     clippy::too_many_arguments,
     clippy::type_complexity
 )]
+#![warn(missing_docs)]
 
+pub(crate) mod epipolar;
 pub mod fivept;
 pub mod linalg;
 pub mod magsac;
 pub mod metrics;
-pub mod poly;
+pub(crate) mod poly;
 pub mod pose;
-pub mod refine;
 pub mod sampler;
 pub mod solvers;

@@ -13,11 +13,11 @@
 //! near-double candidate.
 
 /// Largest supported degree.
-pub const MAX_DEGREE: usize = 10;
+pub(crate) const MAX_DEGREE: usize = 10;
 
 /// `p(z)` by Horner's rule.
 #[inline]
-pub fn eval(c: &[f64], z: f64) -> f64 {
+pub(crate) fn eval(c: &[f64], z: f64) -> f64 {
     let mut v = 0.0;
     for a in c.iter().rev() {
         v = v * z + a;
@@ -216,7 +216,7 @@ fn roots_in(c: &[f64], lo: f64, hi: f64, near_tol: f64, roots: &mut [f64], near:
 /// scaling or root bound is needed. With `near_tol > 0` near-double roots (see [`roots_in`]) are
 /// reported too, after the roots. Returns `(number of roots, number of near-double candidates)`.
 /// A zero or non-finite polynomial has no roots.
-pub fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]) -> (usize, usize) {
+pub(crate) fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]) -> (usize, usize) {
     assert!(c.len() <= MAX_DEGREE + 1, "degree above {MAX_DEGREE}");
     let cmax = c.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     if cmax == 0.0 || !c.iter().all(|v| v.is_finite()) {
@@ -262,7 +262,7 @@ pub fn real_roots_near(c: &[f64], near_tol: f64, out: &mut [f64; 2 * MAX_DEGREE]
 }
 
 /// Real roots of `p` (see [`real_roots_near`]), without near-double candidates.
-pub fn real_roots(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
+pub(crate) fn real_roots(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
     real_roots_near(c, 0.0, out).0
 }
 
@@ -388,7 +388,7 @@ fn root_bound_pow2(p: &[f64], d: usize) -> f64 {
 /// (a root of even multiplicity, without a sign change, is not reported). Falls back to
 /// [`real_roots`] when the Sturm sequence is not generic (a remainder drops more than one degree)
 /// or the bound is out of range. Into `out` in increasing order; returns their number.
-pub fn real_roots_sturm(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
+pub(crate) fn real_roots_sturm(c: &[f64], out: &mut [f64; 2 * MAX_DEGREE]) -> usize {
     let n = sturm_unsorted(c, out);
     // Insertion sort (the fallback's order is arbitrary; Sturm's is already increasing).
     for i in 1..n {
@@ -509,11 +509,101 @@ fn isolate<const D: usize>(st: &Sturm, bound: f64, out: &mut [f64]) -> usize {
 
 /// Product of polynomials `a` (degree `da`) and `b` (degree `db`) into `out[..=da+db]`.
 #[inline]
-pub fn mul_into(a: &[f64], b: &[f64], out: &mut [f64]) {
+pub(crate) fn mul_into(a: &[f64], b: &[f64], out: &mut [f64]) {
     out[..a.len() + b.len() - 1].iter_mut().for_each(|v| *v = 0.0);
     for (i, x) in a.iter().enumerate() {
         for (j, y) in b.iter().enumerate() {
             out[i + j] += x * y;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::SplitMix64;
+
+    /// Ascending coefficients of `∏ (z − rᵢ) · ∏ (z² − 2 aⱼ z + aⱼ² + bⱼ²)` (real roots `rᵢ`, complex
+    /// pairs `aⱼ ± i bⱼ`), scaled by `s`.
+    fn poly_from_roots(real: &[f64], complex: &[(f64, f64)], s: f64) -> Vec<f64> {
+        let mut c = vec![s];
+        let mul = |c: &Vec<f64>, f: &[f64]| {
+            let mut o = vec![0.0; c.len() + f.len() - 1];
+            for (i, a) in c.iter().enumerate() {
+                for (j, b) in f.iter().enumerate() {
+                    o[i + j] += a * b;
+                }
+            }
+            o
+        };
+        for &r in real {
+            c = mul(&c, &[-r, 1.0]);
+        }
+        for &(a, b) in complex {
+            c = mul(&c, &[a * a + b * b, -2.0 * a, 1.0]);
+        }
+        c
+    }
+
+    /// The Sturm root finder finds every real root of degree-2..10 polynomials with well-separated
+    /// roots (moduli 1e-3..1e3, complex pairs mixed in) to 1e-6 relative (the conditioning of the
+    /// rounded coefficients), none spurious, and the same roots as the derivative-bracketing finder to
+    /// 1e-9 relative.
+    #[test]
+    fn sturm_roots_match_known_roots() {
+        let mut rng = SplitMix64(77);
+        for case in 0..5000 {
+            let deg = 2 + case % 9;
+            let n_complex = rng.range(0.0, (deg / 2) as f64 + 0.999) as usize;
+            let n_real = deg - 2 * n_complex;
+            let mag = |rng: &mut SplitMix64| {
+                let m = 10f64.powf(rng.range(-3.0, 3.0));
+                if rng.range(0.0, 1.0) < 0.5 {
+                    -m
+                } else {
+                    m
+                }
+            };
+            let mut real: Vec<f64> = Vec::new();
+            while real.len() < n_real {
+                let r = mag(&mut rng);
+                if real.iter().all(|q| (q - r).abs() > 1e-2 * q.abs().max(r.abs())) {
+                    real.push(r);
+                }
+            }
+            let complex: Vec<(f64, f64)> = (0..n_complex)
+                .map(|_| (mag(&mut rng), rng.range(0.1, 1.0) * 10f64.powf(rng.range(-2.0, 2.0))))
+                .collect();
+            let c = poly_from_roots(&real, &complex, 10f64.powf(rng.range(-5.0, 5.0)));
+            let mut out = [0.0; 2 * MAX_DEGREE];
+            let n = real_roots_sturm(&c, &mut out);
+            let mut old = [0.0; 2 * MAX_DEGREE];
+            let n_old = real_roots(&c, &mut old);
+            let found = &out[..n];
+            assert!(found.windows(2).all(|w| w[0] <= w[1]), "case {case}: not increasing {found:?}");
+            for r in &real {
+                assert!(
+                    found.iter().any(|f| (f - r).abs() <= 1e-6 * r.abs()),
+                    "case {case}: root {r} missed, found {found:?} (real {real:?}, complex {complex:?})"
+                );
+            }
+            assert_eq!(n, n_real, "case {case}: {found:?} vs {real:?}");
+            assert_eq!(n, n_old, "case {case}: sturm {found:?}, bracketing {:?}", &old[..n_old]);
+            for o in &old[..n_old] {
+                assert!(found.iter().any(|f| (f - o).abs() <= 1e-9 * o.abs()), "case {case}: {o} vs {found:?}");
+            }
+        }
+        // Degenerate inputs: zero, constant, linear, a zero root, a double root.
+        let mut out = [0.0; 2 * MAX_DEGREE];
+        assert_eq!(real_roots_sturm(&[0.0; 11], &mut out), 0);
+        assert_eq!(real_roots_sturm(&[3.0], &mut out), 0);
+        assert_eq!(real_roots_sturm(&[2.0, -4.0], &mut out), 1);
+        assert!((out[0] - 0.5).abs() < 1e-15);
+        assert_eq!(real_roots_sturm(&[0.0, -1.0, 0.0, 1.0], &mut out), 3); // z³ − z
+        let mut r = out[..3].to_vec();
+        r.sort_by(f64::total_cmp);
+        assert!((r[0] + 1.0).abs() < 1e-14 && r[1].abs() < 1e-14 && (r[2] - 1.0).abs() < 1e-14, "{r:?}");
+        let n = real_roots_sturm(&poly_from_roots(&[2.0, 2.0, -1.0], &[], 1.0), &mut out);
+        assert!(out[..n].iter().any(|v| (v + 1.0).abs() < 1e-12), "{:?}", &out[..n]);
     }
 }

@@ -4,8 +4,7 @@
 //! essential matrix is `E = [t]ₓ R`, so calibrated points satisfy `x̃1ᵀ E x̃0 = 0`. `t` is returned
 //! with unit norm (the scale is not observable).
 
-use super::linalg::{self, Mat3};
-use super::solvers::Point;
+use super::linalg::{self, Mat3, Point};
 use crate::{Error, Result};
 
 /// `E = [t]ₓ R` (not normalised).

@@ -12,7 +12,7 @@
 use crate::core::rng::SplitMix64;
 
 /// Uniform integer in `0..n` (`n ≥ 1`) by rejection, free of modulo bias.
-pub fn below(rng: &mut SplitMix64, n: usize) -> usize {
+fn below(rng: &mut SplitMix64, n: usize) -> usize {
     let n = n as u64;
     let zone = u64::MAX - (u64::MAX % n);
     loop {
@@ -32,11 +32,29 @@ fn draw(rng: &mut SplitMix64, pool: &mut [usize], n: usize, m: usize, out: &mut 
     }
 }
 
-/// A sampler of minimal sets.
+/// A seeded generator of minimal samples, uniform or PROSAC (see the module documentation).
 #[derive(Debug, Clone)]
-pub enum Sampler {
-    Uniform { rng: SplitMix64, pool: Vec<usize> },
-    Prosac { rng: SplitMix64, order: Vec<usize>, pool: Vec<usize>, t: u64, n: usize, tn: f64, tn_prime: u64 },
+pub struct Sampler {
+    rng: SplitMix64,
+    /// Scratch for the partial shuffle.
+    pool: Vec<usize>,
+    /// `None` for the uniform sampler.
+    prosac: Option<Prosac>,
+}
+
+/// PROSAC's schedule.
+#[derive(Debug, Clone)]
+struct Prosac {
+    /// Correspondences by decreasing confidence.
+    order: Vec<usize>,
+    /// Samples drawn so far.
+    t: u64,
+    /// Size of the current pool of best-ranked points.
+    n: usize,
+    /// `T_n`.
+    tn: f64,
+    /// `T'_n`.
+    tn_prime: u64,
 }
 
 const PROSAC_TN: f64 = 200_000.0;
@@ -44,10 +62,11 @@ const PROSAC_TN: f64 = 200_000.0;
 impl Sampler {
     /// Uniform sampler over `0..n`.
     pub fn uniform(n: usize, seed: u64) -> Self {
-        Sampler::Uniform { rng: SplitMix64(seed), pool: (0..n).collect() }
+        Sampler { rng: SplitMix64(seed), pool: (0..n).collect(), prosac: None }
     }
 
-    /// PROSAC over the correspondences ranked by `confidence` (length `n`; NaN ranks last).
+    /// PROSAC for samples of size `m` over the correspondences ranked by `confidence` (length `n`;
+    /// NaN ranks last).
     pub fn prosac(confidence: &[f64], m: usize, seed: u64) -> Self {
         let n_all = confidence.len();
         let mut order: Vec<usize> = (0..n_all).collect();
@@ -57,35 +76,38 @@ impl Sampler {
         for i in 0..m {
             tn *= (m - i) as f64 / (n_all.max(m) - i) as f64;
         }
-        Sampler::Prosac { rng: SplitMix64(seed), pool: vec![0; n_all], order, t: 0, n: m, tn, tn_prime: 1 }
+        Sampler {
+            rng: SplitMix64(seed),
+            pool: vec![0; n_all],
+            prosac: Some(Prosac { order, t: 0, n: m, tn, tn_prime: 1 }),
+        }
     }
 
-    /// Writes `m` distinct indices (`m ≤ n`) into `out` (cleared first).
+    /// Writes `m` distinct indices (`m ≤ n`; for PROSAC, the `m` it was made for) into `out`
+    /// (cleared first).
     pub fn sample(&mut self, m: usize, out: &mut Vec<usize>) {
         out.clear();
-        match self {
-            Sampler::Uniform { rng, pool } => {
-                let n = pool.len();
-                draw(rng, pool, n, m, out);
-            }
-            Sampler::Prosac { rng, order, pool, t, n, tn, tn_prime } => {
-                let n_all = order.len();
-                *t += 1;
-                while *t > *tn_prime && *n < n_all {
-                    let next = *tn * (*n + 1) as f64 / (*n + 1 - m) as f64;
-                    *tn_prime += (next - *tn).ceil().max(0.0) as u64;
-                    *tn = next;
-                    *n += 1;
-                }
-                if *t as f64 > PROSAC_TN || *t > *tn_prime {
-                    pool.copy_from_slice(order);
-                    draw(rng, pool, n_all, m, out);
-                } else {
-                    pool[..*n].copy_from_slice(&order[..*n]);
-                    draw(rng, pool, *n - 1, m - 1, out);
-                    out.push(order[*n - 1]);
-                }
-            }
+        let Sampler { rng, pool, prosac } = self;
+        let Some(Prosac { order, t, n, tn, tn_prime }) = prosac else {
+            let n = pool.len();
+            draw(rng, pool, n, m, out);
+            return;
+        };
+        let n_all = order.len();
+        *t += 1;
+        while *t > *tn_prime && *n < n_all {
+            let next = *tn * (*n + 1) as f64 / (*n + 1 - m) as f64;
+            *tn_prime += (next - *tn).ceil().max(0.0) as u64;
+            *tn = next;
+            *n += 1;
+        }
+        if *t as f64 > PROSAC_TN || *t > *tn_prime {
+            pool.copy_from_slice(order);
+            draw(rng, pool, n_all, m, out);
+        } else {
+            pool[..*n].copy_from_slice(&order[..*n]);
+            draw(rng, pool, *n - 1, m - 1, out);
+            out.push(order[*n - 1]);
         }
     }
 }

@@ -22,12 +22,15 @@
 //! The solvers return `Ok(vec![])` ("no model") for degenerate samples (coincident points,
 //! numerically rank-deficient systems), and `Err` only for malformed input (length mismatch,
 //! non-finite values, too few points).
+//!
+//! The 5-point solver itself lives in [`super::fivept`]; [`essential_5pt`] is its checked,
+//! allocating entry point.
 
+use super::fivept;
 use super::linalg::{self, Mat3};
 use crate::{Error, Result};
 
-/// 2D point `[x, y]`.
-pub type Point = [f64; 2];
+pub use super::linalg::Point;
 
 fn check_input(what: &str, x0: &[Point], x1: &[Point], w: Option<&[f64]>, min: usize) -> Result<()> {
     if x0.len() != x1.len() {
@@ -59,7 +62,7 @@ fn check_input(what: &str, x0: &[Point], x1: &[Point], w: Option<&[f64]>, min: u
 
 /// Hartley normalisation `T` (3×3) of `pts` with optional weights: `T x̃` has its weighted centroid
 /// at 0 and weighted mean distance √2 from it. `None` when all points coincide.
-pub fn hartley(pts: &[Point], w: Option<&[f64]>) -> Option<Mat3> {
+fn hartley(pts: &[Point], w: Option<&[f64]>) -> Option<Mat3> {
     let wt = |i: usize| w.map_or(1.0, |w| w[i]);
     let sw: f64 = (0..pts.len()).map(wt).sum();
     if !(sw > 0.0) {
@@ -88,14 +91,14 @@ fn epipolar_row(a: &[f64; 3], b: &[f64; 3], s: f64) -> [f64; 9] {
 }
 
 /// Projects a 3×3 matrix onto rank 2 (zeroing its smallest singular value).
-pub fn enforce_rank2(f: &Mat3) -> Result<Mat3> {
+fn enforce_rank2(f: &Mat3) -> Result<Mat3> {
     let (u, s, v) = linalg::svd3(f)?;
     let d = [[s[0], 0.0, 0.0], [0.0, s[1], 0.0], [0.0, 0.0, 0.0]];
     Ok(linalg::mul(&linalg::mul(&u, &d), &linalg::transpose(&v)))
 }
 
 /// Projects a 3×3 matrix onto the essential manifold: singular values `(1, 1, 0)`.
-pub fn enforce_essential(e: &Mat3) -> Result<Mat3> {
+fn enforce_essential(e: &Mat3) -> Result<Mat3> {
     let (u, _, v) = linalg::svd3(e)?;
     let d = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]];
     Ok(linalg::mul(&linalg::mul(&u, &d), &linalg::transpose(&v)))
@@ -130,7 +133,7 @@ pub fn fundamental_8pt(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result<
 }
 
 /// Real roots of `c3 α³ + c2 α² + c1 α + c0` (degree drops when leading coefficients vanish).
-pub fn real_roots_cubic(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
+fn real_roots_cubic(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
     let scale = c3.abs().max(c2.abs()).max(c1.abs()).max(c0.abs());
     if !(scale > 0.0) || !scale.is_finite() {
         return vec![];
@@ -265,7 +268,7 @@ fn denormalized_homography(h: &Mat3, t0: &Mat3, t1: &Mat3) -> Vec<Mat3> {
 /// `Σᵢ wᵢ ‖Aᵢ h‖²` over the Hartley-normalised DLT rows `Aᵢ`), from the 9×9 normal matrix
 /// `M = Σᵢ wᵢ AᵢᵀAᵢ` instead of the `2n × 9` system: `h` is the eigenvector of `M`'s smallest
 /// eigenvalue. Accumulating `M` costs 24 multiply-adds per correspondence and the decomposition
-/// (cyclic Jacobi, [`linalg::sym_eigen`]) is of a fixed 9×9 matrix, against a Householder QR and SVD
+/// (cyclic Jacobi, `linalg::sym_eigen`) is of a fixed 9×9 matrix, against a Householder QR and SVD
 /// of all `2n` rows. Squaring the system's condition number costs digits only on ill-conditioned
 /// sets; with the normalisation it agrees with [`homography_dlt`] to 1e-8 (projective distance) on
 /// noisy, weighted, well-spread points (`tests/geometry_solvers.rs`). The same input errors as
@@ -369,92 +372,6 @@ pub fn homography_4pt(x0: &[Point; 4], x1: &[Point; 4]) -> Option<Mat3> {
     linalg::normalize_projective(&h)
 }
 
-// ---- 5-point essential (Stewénius, Engels, Nistér 2006) ----------------------------------------
-//
-// E = x X + y Y + z Z + W over the 4-dimensional null space {X, Y, Z, W} of the 5 epipolar
-// constraints. The 10 cubic constraints det E = 0 and 2 E Eᵀ E − tr(E Eᵀ) E = 0 are written over the
-// 20 monomials of degree ≤ 3 in (x, y, z): the 10 cubic ones first, then the basis
-// B = [x², xy, xz, y², yz, z², x, y, z, 1]. Eliminating the cubic block (10×10 solve) expresses every
-// cubic monomial in B, which gives the action matrix of multiplication by x on B; its real
-// eigenvectors are B evaluated at the solutions, from which x, y, z are read.
-
-const MONOMIALS: [[u8; 3]; 20] = [
-    [3, 0, 0],
-    [2, 1, 0],
-    [2, 0, 1],
-    [1, 2, 0],
-    [1, 1, 1],
-    [1, 0, 2],
-    [0, 3, 0],
-    [0, 2, 1],
-    [0, 1, 2],
-    [0, 0, 3],
-    [2, 0, 0],
-    [1, 1, 0],
-    [1, 0, 1],
-    [0, 2, 0],
-    [0, 1, 1],
-    [0, 0, 2],
-    [1, 0, 0],
-    [0, 1, 0],
-    [0, 0, 1],
-    [0, 0, 0],
-];
-
-type Poly = [f64; 20];
-
-fn mono_index(e: [u8; 3]) -> usize {
-    MONOMIALS.iter().position(|m| *m == e).unwrap_or(19)
-}
-
-/// `MONO_MUL[i][j]`: index of the product of monomials i and j, or 255 when its degree exceeds 3.
-const MONO_MUL: [[u8; 20]; 20] = {
-    let mut t = [[255u8; 20]; 20];
-    let mut i = 0;
-    while i < 20 {
-        let mut j = 0;
-        while j < 20 {
-            let e = [
-                MONOMIALS[i][0] + MONOMIALS[j][0],
-                MONOMIALS[i][1] + MONOMIALS[j][1],
-                MONOMIALS[i][2] + MONOMIALS[j][2],
-            ];
-            let mut k = 0;
-            while k < 20 {
-                if MONOMIALS[k][0] == e[0] && MONOMIALS[k][1] == e[1] && MONOMIALS[k][2] == e[2] {
-                    t[i][j] = k as u8;
-                }
-                k += 1;
-            }
-            j += 1;
-        }
-        i += 1;
-    }
-    t
-};
-
-fn poly_mul(p: &Poly, q: &Poly) -> Poly {
-    let mut r = [0.0; 20];
-    for (i, a) in p.iter().enumerate() {
-        if *a == 0.0 {
-            continue;
-        }
-        for (j, b) in q.iter().enumerate() {
-            let k = MONO_MUL[i][j];
-            if *b != 0.0 && k != 255 {
-                r[k as usize] += a * b;
-            }
-        }
-    }
-    r
-}
-
-fn poly_add(p: &Poly, q: &Poly, s: f64) -> Poly {
-    let mut r = *p;
-    r.iter_mut().zip(q).for_each(|(a, b)| *a += s * b);
-    r
-}
-
 /// 5-point essential matrix solver (allocation-free, [`super::fivept`]: Householder null space,
 /// Gauss–Jordan elimination, degree-10 hidden-variable polynomial). Input: `n ≥ 5` correspondences
 /// in calibrated coordinates (with `n > 5` the null space is that of the 4 smallest right singular
@@ -466,140 +383,25 @@ pub fn essential_5pt(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
     let n = if x0.len() == 5 {
         let a: [Point; 5] = std::array::from_fn(|i| x0[i]);
         let b: [Point; 5] = std::array::from_fn(|i| x1[i]);
-        super::fivept::essential_5pt_minimal(&a, &b, true, &mut out)
+        fivept::essential_5pt_minimal(&a, &b, true, &mut out)
     } else {
-        let rows: Vec<[f64; 9]> =
-            (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
-        let (sv, v) = linalg::svd_right(&rows, 9)?;
-        if sv[4] <= 1e-12 * sv[0] {
-            return Ok(vec![]);
-        }
-        let basis: [[f64; 9]; 4] = std::array::from_fn(|k| std::array::from_fn(|r| v[r][5 + k]));
-        super::fivept::solve_from_basis(&basis, true, &mut out)
+        let Some(basis) = essential_null_basis(x0, x1)? else { return Ok(vec![]) };
+        fivept::solve_from_basis(&basis, true, &mut out)
     };
     Ok(out[..n].to_vec())
 }
 
-/// 5-point essential matrix solver by the action matrix on faer (the reference for
-/// [`essential_5pt`], which computes the same solution set allocation-free and ~20× faster).
-/// Input: `n ≥ 5` correspondences in calibrated coordinates (with `n > 5` the 4 smallest right
-/// singular vectors are used). Output: up to 10 real solutions, each with singular values
-/// ∝ (1, 1, 0), unit Frobenius norm.
-pub fn essential_5pt_reference(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
-    check_input("5-point essential", x0, x1, None, 5)?;
+/// The null space of the epipolar constraints of `n ≥ 5` calibrated correspondences: the right
+/// singular vectors of the 4 smallest singular values (faer's SVD), each a row-major E; `None` when
+/// the system is rank-deficient (`σ₅ ≤ 1e-12 σ₁`: duplicate or degenerate points).
+fn essential_null_basis(x0: &[Point], x1: &[Point]) -> Result<Option<[[f64; 9]; 4]>> {
     let rows: Vec<[f64; 9]> =
         (0..x0.len()).map(|i| epipolar_row(&[x0[i][0], x0[i][1], 1.0], &[x1[i][0], x1[i][1], 1.0], 1.0)).collect();
     let (sv, v) = linalg::svd_right(&rows, 9)?;
     if sv[4] <= 1e-12 * sv[0] {
-        return Ok(vec![]); // rank-deficient sample (duplicate or degenerate points)
+        return Ok(None);
     }
-    let basis: Vec<Mat3> =
-        (0..4).map(|k| linalg::from_row_major(&(0..9).map(|r| v[r][5 + k]).collect::<Vec<_>>())).collect();
-    Ok(essential_from_basis_action(&basis))
-}
-
-/// The essential matrices in the span `x X + y Y + z Z + W` of `basis` by the action matrix of
-/// multiplication by x (eigenvectors by faer); the fallback of [`super::fivept`] for
-/// ill-conditioned hidden-variable polynomials.
-pub(crate) fn essential_from_basis_action(basis: &[Mat3]) -> Vec<Mat3> {
-    // E entries as linear polynomials in x, y, z.
-    let (ix, iy, iz, i1) = (mono_index([1, 0, 0]), mono_index([0, 1, 0]), mono_index([0, 0, 1]), 19);
-    let mut e = [[[0.0; 20]; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            e[i][j][ix] = basis[0][i][j];
-            e[i][j][iy] = basis[1][i][j];
-            e[i][j][iz] = basis[2][i][j];
-            e[i][j][i1] = basis[3][i][j];
-        }
-    }
-    let mut eqs: Vec<Poly> = Vec::with_capacity(10);
-    let minor = |a: usize, b: usize, c: usize, d: usize| {
-        poly_add(&poly_mul(&e[1][a], &e[2][b]), &poly_mul(&e[1][c], &e[2][d]), -1.0)
-    };
-    let det = poly_add(
-        &poly_add(&poly_mul(&e[0][0], &minor(1, 2, 2, 1)), &poly_mul(&e[0][1], &minor(0, 2, 2, 0)), -1.0),
-        &poly_mul(&e[0][2], &minor(0, 1, 1, 0)),
-        1.0,
-    );
-    eqs.push(det);
-    let mut eet = [[[0.0; 20]; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            for k in 0..3 {
-                eet[i][j] = poly_add(&eet[i][j], &poly_mul(&e[i][k], &e[j][k]), 1.0);
-            }
-        }
-    }
-    let tr = poly_add(&poly_add(&eet[0][0], &eet[1][1], 1.0), &eet[2][2], 1.0);
-    for i in 0..3 {
-        for j in 0..3 {
-            let mut p = poly_mul(&tr, &e[i][j]);
-            p.iter_mut().for_each(|v| *v = -*v);
-            for k in 0..3 {
-                p = poly_add(&p, &poly_mul(&eet[i][k], &e[k][j]), 2.0);
-            }
-            eqs.push(p);
-        }
-    }
-    let a: Vec<Vec<f64>> = eqs.iter().map(|p| p[..10].to_vec()).collect();
-    let b: Vec<Vec<f64>> = eqs.iter().map(|p| p[10..].to_vec()).collect();
-    let Some(x) = linalg::solve(a, b) else { return vec![] };
-    // cubic_m = −Σ_j x[m][j] B_j.  Action matrix of multiplication by x on B.
-    let mut act = faer::Mat::<f64>::zeros(10, 10);
-    let times_x: [(bool, usize); 10] = [
-        (true, 0),
-        (true, 1),
-        (true, 2),
-        (true, 3),
-        (true, 4),
-        (true, 5),
-        (false, 0),
-        (false, 1),
-        (false, 2),
-        (false, 6),
-    ];
-    for (r, (cubic, k)) in times_x.iter().enumerate() {
-        for c in 0..10 {
-            act[(r, c)] = if *cubic {
-                -x[*k][c]
-            } else if c == *k {
-                1.0
-            } else {
-                0.0
-            };
-        }
-    }
-    let Ok(eig) = act.eigen() else { return vec![] };
-    let s = eig.S().column_vector();
-    let u = eig.U();
-    let mut out = Vec::new();
-    for k in 0..10 {
-        let lam = s[k];
-        if !(lam.im.abs() <= 1e-8 * lam.re.abs().max(1.0)) {
-            continue;
-        }
-        let v1 = u[(9, k)];
-        let n1 = v1.re * v1.re + v1.im * v1.im;
-        if !(n1 > 1e-20) {
-            continue;
-        }
-        let re = |c: usize| {
-            let a = u[(c, k)];
-            (a.re * v1.re + a.im * v1.im) / n1
-        };
-        let (xs, ys, zs) = (re(6), re(7), re(8));
-        let mut m = [[0.0; 3]; 3];
-        for i in 0..3 {
-            for j in 0..3 {
-                m[i][j] = xs * basis[0][i][j] + ys * basis[1][i][j] + zs * basis[2][i][j] + basis[3][i][j];
-            }
-        }
-        if let Some(m) = linalg::normalize_projective(&m) {
-            out.push(m);
-        }
-    }
-    out
+    Ok(Some(std::array::from_fn(|k| std::array::from_fn(|r| v[r][5 + k]))))
 }
 
 /// Non-minimal (optionally weighted) essential matrix: the weighted 8-point least squares in
@@ -617,4 +419,135 @@ pub fn essential_linear(x0: &[Point], x1: &[Point], w: Option<&[f64]>) -> Result
     let e = linalg::from_row_major(&(0..9).map(|r| v[r][8]).collect::<Vec<_>>());
     let e = enforce_essential(&e)?;
     Ok(linalg::normalize_projective(&e).into_iter().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::SplitMix64;
+    use crate::geometry::pose;
+    use proptest::prelude::*;
+
+    /// A random rotation (Rodrigues) about a uniformly random axis by an angle in ±`max_angle`
+    /// radians (the integration tests' `random_rotation`, so both draw the same scenes).
+    fn rotation(rng: &mut SplitMix64, max_angle: f64) -> Mat3 {
+        let axis = [rng.normal(), rng.normal(), rng.normal()];
+        let n = linalg::dot(&axis, &axis).sqrt();
+        let a = rng.range(-max_angle, max_angle);
+        let k = linalg::skew(&[axis[0] / n, axis[1] / n, axis[2] / n]);
+        let k2 = linalg::mul(&k, &k);
+        let mut r = linalg::IDENTITY;
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] += a.sin() * k[i][j] + (1.0 - a.cos()) * k2[i][j];
+            }
+        }
+        r
+    }
+
+    /// A random two-view scene: (R, t) and `n` calibrated correspondences in front of both cameras.
+    fn scene(seed: u64, n: usize) -> (Mat3, [f64; 3], Vec<Point>, Vec<Point>) {
+        let mut rng = SplitMix64(seed);
+        let r = rotation(&mut rng, 0.5);
+        let t = [rng.range(-1.0, 1.0), rng.range(-0.5, 0.5), rng.range(-0.3, 0.3)];
+        let (mut a, mut b) = (vec![], vec![]);
+        while a.len() < n {
+            let x0 = [rng.range(-1.5, 1.5), rng.range(-1.5, 1.5), rng.range(3.0, 8.0)];
+            let x1 = linalg::mul_vec(&r, &x0);
+            let x1 = [x1[0] + t[0], x1[1] + t[1], x1[2] + t[2]];
+            if x1[2] < 0.5 {
+                continue;
+            }
+            a.push([x0[0] / x0[2], x0[1] / x0[2]]);
+            b.push([x1[0] / x1[2], x1[1] / x1[2]]);
+        }
+        (r, t, a, b)
+    }
+
+    /// The 5-point essential matrices by the action matrix on faer, the reference that
+    /// [`essential_5pt`] is tested against (which computes the same solution set allocation-free,
+    /// about 4× faster on exact minimal samples). Input: `n ≥ 5` correspondences in calibrated
+    /// coordinates (the null space always by SVD). Output: up to 10 real solutions, each with
+    /// singular values ∝ (1, 1, 0), unit Frobenius norm.
+    fn essential_5pt_reference(x0: &[Point], x1: &[Point]) -> Result<Vec<Mat3>> {
+        check_input("5-point essential", x0, x1, None, 5)?;
+        let Some(basis) = essential_null_basis(x0, x1)? else { return Ok(vec![]) };
+        let basis: Vec<Mat3> = basis.iter().map(|v| linalg::from_row_major(v)).collect();
+        Ok(fivept::essential_from_basis_action(&basis))
+    }
+
+    fn dist_projective(a: &Mat3, b: &Mat3) -> f64 {
+        let a = linalg::normalize_projective(a).unwrap();
+        let b = linalg::normalize_projective(b).unwrap();
+        let d: f64 = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).powi(2)).sum();
+        let s: f64 = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x + y).powi(2)).sum();
+        d.min(s).sqrt()
+    }
+
+    fn nearest(sols: &[Mat3], truth: &Mat3) -> f64 {
+        sols.iter().map(|e| dist_projective(e, truth)).filter(|d| !d.is_nan()).fold(f64::INFINITY, f64::min)
+    }
+
+    fn algebraic(f: &Mat3, a: &Point, b: &Point) -> f64 {
+        let v = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
+        (b[0] * v[0] + b[1] * v[1] + v[2]) / linalg::norm(f)
+    }
+
+    // A fixed proptest seed: a few random samples in 10⁵ are ill-conditioned enough to miss the true
+    // E (see `five_point_recovery_rate`), which must not make CI flaky.
+    proptest! {
+        #![proptest_config(ProptestConfig {
+            cases: 512,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(5),
+            ..ProptestConfig::default()
+        })]
+
+        /// The allocation-free solver: every solution satisfies the 5 constraints and the essential
+        /// constraints to 1e-9, the true E is among them, and the solution set is the action-matrix
+        /// reference's (each real solution of one is within 1e-6 of one of the other's, except for
+        /// ill-conditioned roots, which both may report or miss).
+        #[test]
+        fn five_point_fast_matches_reference(seed in any::<u64>()) {
+            let (r, t, a, b) = scene(seed, 5);
+            let e_true = pose::essential_from_rt(&r, &t);
+            let fast = essential_5pt(&a, &b).unwrap();
+            let reference = essential_5pt_reference(&a, &b).unwrap();
+            for e in &fast {
+                for i in 0..5 {
+                    prop_assert!(algebraic(e, &a[i], &b[i]).abs() < 1e-9);
+                }
+                prop_assert!(linalg::det(e).abs() < 1e-9);
+                let eet = linalg::mul(e, &linalg::transpose(e));
+                let tr = eet[0][0] + eet[1][1] + eet[2][2];
+                let c = linalg::mul(&eet, e);
+                for i in 0..3 {
+                    for j in 0..3 {
+                        prop_assert!((2.0 * c[i][j] - tr * e[i][j]).abs() < 1e-9);
+                    }
+                }
+            }
+            let best = nearest(&fast, &e_true);
+            prop_assert!(best < 1e-7, "best {best}");
+            let unmatched_fast = fast.iter().filter(|e| nearest(&reference, e) > 1e-6).count();
+            let unmatched_ref = reference.iter().filter(|e| nearest(&fast, e) > 1e-6).count();
+            prop_assert!(unmatched_fast <= 1 && unmatched_ref <= 1,
+                "fast {} vs reference {} solutions, {unmatched_fast}/{unmatched_ref} unmatched", fast.len(), reference.len());
+        }
+    }
+
+    /// On 20 000 seeded exact samples the allocation-free solver misses the true E (no solution
+    /// within 1e-7) at most as often as the action-matrix reference, and at most twice.
+    #[test]
+    fn five_point_recovery_rate() {
+        let (mut fast_missed, mut ref_missed) = (0, 0);
+        for seed in 0..20_000u64 {
+            let (r, t, a, b) = scene(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15), 5);
+            let e_true = pose::essential_from_rt(&r, &t);
+            let missed = |sols: Vec<Mat3>| usize::from(nearest(&sols, &e_true) >= 1e-7);
+            fast_missed += missed(essential_5pt(&a, &b).unwrap());
+            ref_missed += missed(essential_5pt_reference(&a, &b).unwrap());
+        }
+        println!("missed: fast {fast_missed}, reference {ref_missed} of 20000");
+        assert!(fast_missed <= 2 && fast_missed <= ref_missed, "fast {fast_missed}, reference {ref_missed}");
+    }
 }

@@ -1,78 +1,12 @@
-//! MAGSAC++ (Barath, Noskova, Ivashechkin, Matas, CVPR 2020): σ-consensus++ scoring and
-//! iteratively re-weighted least-squares polishing inside a RANSAC loop.
-//!
-//! # Quality function
-//! Residuals `r` are geometric distances in pixels (Sampson distance for E and F, the transfer
-//! distance `‖x1 − π(H x̃0)‖` for H). The noise σ is marginalised over `[0, σ_max]`; the residual of an
-//! inlier follows a χ distribution with `ν = 4` degrees of freedom (a correspondence is a point of
-//! ℝ⁴, as in the paper and danini/magsac). With `k` the 0.99 quantile of χ_ν (`k² = χ²_ν⁻¹(0.99)`,
-//! `k = 3.6437` for ν = 4) and the user's threshold `τ` (pixels), `σ_max = τ / k`, so that points with
-//! `r > τ = k σ_max` are outliers. With `Γ(a, x)` / `γ(a, x)` the upper / lower incomplete gamma
-//! functions (not regularised) and `C = 1 / (2^{ν/2} Γ(ν/2))`:
-//!
-//! - loss `ρ(r) = (2^{(ν+1)/2} / σ_max) · [ σ_max²/2 · γ((ν+1)/2, r²/(2σ_max²))
-//!   + r²/4 · (Γ((ν−1)/2, r²/(2σ_max²)) − Γ((ν−1)/2, k²/2)) ]` for `r ≤ τ`, and the constant
-//!   `ρ(τ) = σ_max 2^{(ν−1)/2} γ((ν+1)/2, k²/2)` for `r > τ` (ρ is continuous at τ);
-//! - IRLS weight `w(r) = C 2^{(ν−1)/2} / σ_max · (Γ((ν−1)/2, r²/(2σ_max²)) − Γ((ν−1)/2, k²/2))` for
-//!   `r ≤ τ`, else 0.
-//!
-//! The model's loss is `L = Σᵢ ρ(rᵢ)` (lower is better); its score is `1 / L`, as danini/magsac
-//! reports it. The incomplete gammas are evaluated exactly (series / continued fraction); scoring in
-//! the loop interpolates an exact 8193-entry table of ρ over `r² ∈ [0, τ²]` (error < 1e-6 · ρ(τ)), and
-//! the IRLS weights one of w.
-//!
-//! # Loop
-//! Each iteration draws a minimal sample (uniform or PROSAC, see [`super::sampler`]), solves it
-//! (5-point E, 7-point F, closed-form 4-point H [`solvers::homography_4pt`]), and scores every
-//! solution. When a solution beats the best so far (for E: the best unpolished solution so far,
-//! PoseLib's local-optimisation trigger), it is polished by σ-consensus++: up to `irls_iterations` weighted least-squares fits
-//! (Levenberg–Marquardt on the essential manifold for E minimising the weighted Sampson error,
-//! Sampson-weighted 8-point for F, weighted DLT for H) with the weights `w(r)` of the current model; the polished
-//! model replaces the best when its loss is lower. The final best model gets `10 · irls_iterations` more steps
-//! (for E: refinement over all correspondences, first with the scoring loss, then with the wider
-//! [`MagsacLoss::polishing`] loss). The iteration budget is updated adaptively,
-//! `N = ⌈log(1 − confidence) / log(1 − (I/n)^m)⌉` with `I` the number of points with `r ≤ τ`,
-//! bounded by `[min_iterations, max_iterations]`.
-//!
-//! # Near-planar scenes (E)
-//! When the points lie close to a plane, the epipolar constraint leaves the pose ill-determined
-//! along the family of essential matrices compatible with the plane's homography, and the loop
-//! often ends near the plane's "twin" pose. So the polished E competes with the plane-induced
-//! poses, as in COLMAP / ORB-SLAM-style model selection: a homography is fitted by MAGSAC++ to the
-//! inliers of E with the wider tolerance [`PLANAR_THRESHOLD`]` · τ` (parallax moves near-planar
-//! points off the plane by more than the noise), decomposed ([`pose::decompose_homography`]) into
-//! its two essential matrices, and — when the plane holds at least [`PLANAR_CONTENDER`] of E's
-//! inliers — each is polished like E (refinement over all correspondences with
-//! [`MagsacLoss::polishing`]). The lowest polishing loss among E and the two polished twins wins,
-//! where a correspondence that the candidate explains only with a point behind either camera counts
-//! as an outlier ([`Problem::cheiral_loss`], as PoseLib's MSAC score counts it), and a twin must be
-//! physical: the plane's points in front of camera 0 on its plane ([`pose::plane_front_fraction`]
-//! ≥ [`PLANAR_VISIBLE`]); when one twin is and the other is not, the other does not contend, nor
-//! does E when it is nearer the non-physical twin. Why both: the epipolar residuals alone cannot
-//! tell the twins apart — on the benchmark's near-planar scenes, in 21 of the 26 where the wrong
-//! twin won and PoseLib found the true pose, the wrong pose had the lower MSAC score (squared
-//! Sampson distance truncated at τ), and the true pose unrefined a higher one than it in 24: its
-//! epipole often lies inside the image, where every correspondence is close to some epipolar line,
-//! so outliers near the epipole pass as inliers; many of those triangulate behind a camera.
-//! Benchmark near-planar AUC@5/10/20: 0.326/0.437/0.538 with the plain loss, 0.361/0.491/0.604 with
-//! the visibility test, 0.431/0.583/0.712 with both (0.425/0.575/0.703 with the cheirality alone).
-//! (Reporting the plane's own, unpolished pose when the plane holds nearly all inliers helped the
-//! benchmark's near-planar scenes but cost accuracy on small-baseline 3D scenes, whose points all fit
-//! the infinite homography within 3τ: not done.)
-//!
-//! The essential matrix is estimated in calibrated coordinates (`K0⁻¹ x̃0`, `K1⁻¹ x̃1`) and scored in
-//! pixels through `F = K1⁻ᵀ E K0⁻¹`, so the threshold is always in pixels.
-//!
-//! # Degenerate input
-//! Mismatched lengths, non-finite coordinates, fewer than `m` correspondences, an invalid
-//! configuration or a singular K are errors. When no minimal sample yields a model, or the best
-//! model has fewer than `max(2m, min_inliers)` inliers, the result is `Ok(None)` — "no model".
-//! Everything is deterministic for a given seed.
+//! The MAGSAC++ estimator: input checks, the RANSAC loop with σ-consensus++ polishing, the local
+//! optimisation of E and the near-planar competition (all described in the parent module).
 
-use super::linalg::{self, Mat3};
-use super::sampler::Sampler;
-use super::solvers::{self, Point};
-use super::{fivept, pose, refine};
+use super::loss::MagsacLoss;
+use super::refine;
+use crate::geometry::epipolar::{self, EpipolarTerms};
+use crate::geometry::linalg::{self, Mat3, Point};
+use crate::geometry::sampler::Sampler;
+use crate::geometry::{fivept, pose, solvers};
 use crate::{Error, Result};
 
 /// Which model to estimate.
@@ -104,12 +38,15 @@ pub struct MagsacConfig {
     pub threshold: f64,
     /// Confidence for the adaptive termination, in (0, 1). Default 0.999.
     pub confidence: f64,
+    /// Iterations run whatever the adaptive budget says (capped by `max_iterations`). Default 50.
     pub min_iterations: usize,
+    /// Upper bound on the iterations, ≥ 1. Default 10 000.
     pub max_iterations: usize,
     /// IRLS steps of σ-consensus++. Default 3.
     pub irls_iterations: usize,
     /// A model needs at least `max(2m, min_inliers)` inliers to be reported. Default 0.
     pub min_inliers: usize,
+    /// Seed of the sampler's SplitMix64 (the result is a function of the input and the seed). Default 0.
     pub seed: u64,
     /// Per-correspondence confidences (higher first) switch the sampler to PROSAC.
     pub prosac_confidence: Option<Vec<f64>>,
@@ -137,6 +74,7 @@ pub struct Estimate {
     pub model: Mat3,
     /// `r ≤ τ`, per correspondence.
     pub inliers: Vec<bool>,
+    /// Number of `true` in `inliers`.
     pub num_inliers: usize,
     /// Residual per correspondence, pixels.
     pub residuals: Vec<f64>,
@@ -144,152 +82,14 @@ pub struct Estimate {
     pub loss: f64,
     /// `1 / L`.
     pub score: f64,
+    /// RANSAC iterations run (minimal samples drawn).
     pub iterations: usize,
     /// For E: `(R, t, number of inliers in front of both cameras)` by the cheirality test.
     pub pose: Option<(Mat3, [f64; 3], usize)>,
 }
 
-// ---- incomplete gamma functions ---------------------------------------------------------------
-
-/// `ln Γ(a)` for `a > 0` (Lanczos, g = 7, 9 terms; relative error ~1e-15).
-pub fn ln_gamma(a: f64) -> f64 {
-    const G: [f64; 9] = [
-        0.999_999_999_999_809_9,
-        676.520_368_121_885_1,
-        -1_259.139_216_722_402_8,
-        771.323_428_777_653_1,
-        -176.615_029_162_140_6,
-        12.507_343_278_686_905,
-        -0.138_571_095_265_720_12,
-        9.984_369_578_019_572e-6,
-        1.505_632_735_149_311_6e-7,
-    ];
-    if a < 0.5 {
-        return (std::f64::consts::PI / (std::f64::consts::PI * a).sin()).ln() - ln_gamma(1.0 - a);
-    }
-    let a = a - 1.0;
-    let mut s = G[0];
-    for (i, g) in G.iter().enumerate().skip(1) {
-        s += g / (a + i as f64);
-    }
-    let t = a + 7.5;
-    0.5 * (2.0 * std::f64::consts::PI).ln() + (a + 0.5) * t.ln() - t + s.ln()
-}
-
-/// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a)`, `a > 0`, `x ≥ 0`.
-pub fn gamma_p(a: f64, x: f64) -> f64 {
-    if x <= 0.0 {
-        return 0.0;
-    }
-    let lg = ln_gamma(a);
-    if x < a + 1.0 {
-        let (mut ap, mut sum, mut del) = (a, 1.0 / a, 1.0 / a);
-        for _ in 0..500 {
-            ap += 1.0;
-            del *= x / ap;
-            sum += del;
-            if del.abs() < sum.abs() * 1e-17 {
-                break;
-            }
-        }
-        (sum.ln() - x + a * x.ln() - lg).exp()
-    } else {
-        1.0 - gamma_q_cf(a, x, lg)
-    }
-}
-
-fn gamma_q_cf(a: f64, x: f64, lg: f64) -> f64 {
-    // Modified Lentz continued fraction for Q(a, x).
-    let tiny = 1e-300;
-    let mut b = x + 1.0 - a;
-    let mut c = 1.0 / tiny;
-    let mut d = 1.0 / b;
-    let mut h = d;
-    for i in 1..500 {
-        let an = -(i as f64) * (i as f64 - a);
-        b += 2.0;
-        d = an * d + b;
-        if d.abs() < tiny {
-            d = tiny;
-        }
-        c = b + an / c;
-        if c.abs() < tiny {
-            c = tiny;
-        }
-        d = 1.0 / d;
-        let del = d * c;
-        h *= del;
-        if (del - 1.0).abs() < 1e-16 {
-            break;
-        }
-    }
-    (-x + a * x.ln() - lg).exp() * h
-}
-
-/// Regularised upper incomplete gamma `Q(a, x) = 1 − P(a, x)`.
-pub fn gamma_q(a: f64, x: f64) -> f64 {
-    if x <= 0.0 {
-        return 1.0;
-    }
-    if x < a + 1.0 {
-        1.0 - gamma_p(a, x)
-    } else {
-        gamma_q_cf(a, x, ln_gamma(a))
-    }
-}
-
-/// Upper incomplete gamma `Γ(a, x)` (not regularised).
-pub fn upper_gamma(a: f64, x: f64) -> f64 {
-    gamma_q(a, x) * ln_gamma(a).exp()
-}
-
-/// Lower incomplete gamma `γ(a, x)` (not regularised).
-pub fn lower_gamma(a: f64, x: f64) -> f64 {
-    gamma_p(a, x) * ln_gamma(a).exp()
-}
-
-/// `k` with `P(ν/2, k²/2) = q`: the q-quantile of the χ distribution with ν degrees of freedom.
-pub fn chi_quantile(nu: f64, q: f64) -> f64 {
-    let (mut lo, mut hi) = (0.0f64, 100.0f64);
-    for _ in 0..200 {
-        let mid = 0.5 * (lo + hi);
-        if gamma_p(nu / 2.0, mid * mid / 2.0) < q {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    0.5 * (lo + hi)
-}
-
-/// The MAGSAC++ loss and weight for a threshold τ (see the module documentation).
-#[derive(Debug, Clone)]
-pub struct MagsacLoss {
-    pub nu: f64,
-    pub k: f64,
-    pub threshold: f64,
-    pub sigma_max: f64,
-    upper_k: f64,
-    outlier_loss: f64,
-    c: f64,
-    /// `ρ / lut_scale` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`, for [`MagsacLoss::loss_fast`]
-    /// (shared by all thresholds).
-    lut: &'static [f64],
-    /// `w / wlut_scale` at the same points, for [`MagsacLoss::weight_fast`].
-    wlut: &'static [f64],
-    lut_scale: f64,
-    wlut_scale: f64,
-}
-
-/// σ_max of [`MagsacLoss::polishing`], in units of τ.
-pub const POLISH_SIGMA: f64 = 0.7;
-/// Residual cut-off of [`MagsacLoss::polishing`], in units of τ.
-pub const POLISH_CUTOFF: f64 = 1.5;
-
-const LUT_N: usize = 8192;
-
 /// Residual tolerance of the homography fit behind the plane-induced essential hypotheses, in units
-/// of τ (see the module documentation; the fit runs on the essential model's inliers).
+/// of τ (see the [module documentation](super); the fit runs on the essential model's inliers).
 pub const PLANAR_THRESHOLD: f64 = 3.0;
 /// Iteration budget of that fit (on the inliers of E a plane, when there is one, holds most points).
 pub const PLANAR_ITERATIONS: usize = 50;
@@ -303,164 +103,6 @@ pub const PLANAR_CONTENDER: f64 = 0.8;
 /// near-planar scenes, measured before the competition's loss counted cheirality: 0.98 and 0.99
 /// gave the same AUC, 1 one or two scenes more, 0.95 fewer.)
 pub const PLANAR_VISIBLE: f64 = 0.99;
-
-impl MagsacLoss {
-    /// ν = 4 degrees of freedom, k = 0.99 quantile of χ₄, σ_max = τ / k.
-    pub fn new(threshold: f64) -> Self {
-        // ρ scales as τ ρ₁(r/τ) and w as w₁(r/τ)/τ: the tables are computed once, for τ = 1.
-        static UNIT: std::sync::OnceLock<(f64, Vec<f64>, Vec<f64>)> = std::sync::OnceLock::new();
-        let (k, lut, wlut) = UNIT.get_or_init(|| {
-            let l = MagsacLoss::exact(1.0, None);
-            (l.k, l.table(|l, r| l.loss(r)), l.table(|l, r| l.weight(r)))
-        });
-        let mut l = MagsacLoss::exact(threshold, Some(*k));
-        (l.lut, l.wlut, l.lut_scale, l.wlut_scale) = (lut, wlut, threshold, 1.0 / threshold);
-        l
-    }
-
-    /// The constants for threshold τ (σ_max = τ/k), without tables.
-    fn exact(threshold: f64, k: Option<f64>) -> Self {
-        let nu = 4.0;
-        let k = k.unwrap_or_else(|| chi_quantile(nu, 0.99));
-        let sigma_max = threshold / k;
-        let upper_k = upper_gamma((nu - 1.0) / 2.0, k * k / 2.0);
-        let outlier_loss = sigma_max * 2f64.powf((nu - 1.0) / 2.0) * lower_gamma((nu + 1.0) / 2.0, k * k / 2.0);
-        let c = 1.0 / (2f64.powf(nu / 2.0) * ln_gamma(nu / 2.0).exp());
-        MagsacLoss {
-            nu,
-            k,
-            threshold,
-            sigma_max,
-            upper_k,
-            outlier_loss,
-            c,
-            lut: &[],
-            wlut: &[],
-            lut_scale: 1.0,
-            wlut_scale: 1.0,
-        }
-    }
-
-    /// `f` at `r² = τ² j / LUT_N`, `j = 0..=LUT_N`.
-    fn table(&self, f: impl Fn(&Self, f64) -> f64) -> Vec<f64> {
-        (0..=LUT_N).map(|j| f(self, self.threshold * (j as f64 / LUT_N as f64).sqrt())).collect()
-    }
-
-    /// The loss of danini/magsac's σ-consensus++ polishing (`magsac.h`, `sigmaConsensusPlusPlus`,
-    /// which scores with `σ_max = τ / k` but re-weights with a wider σ_max): the same formulas with
-    /// `σ_max = POLISH_SIGMA · τ` and residuals cut at `POLISH_CUTOFF · τ` (`Γ((ν−1)/2, k²/2)` keeps
-    /// k = 3.64), `ρ(r > cutoff) = ρ(cutoff)`.
-    pub fn polishing(threshold: f64) -> Self {
-        static UNIT: std::sync::OnceLock<(MagsacLoss, Vec<f64>, Vec<f64>)> = std::sync::OnceLock::new();
-        let (unit, lut, wlut) = UNIT.get_or_init(|| {
-            let mut l = MagsacLoss::exact(POLISH_CUTOFF, None);
-            l.sigma_max = POLISH_SIGMA;
-            l.outlier_loss = f64::INFINITY;
-            l.outlier_loss = l.loss(POLISH_CUTOFF);
-            let (a, b) = (l.table(|l, r| l.loss(r)), l.table(|l, r| l.weight(r)));
-            (l, a, b)
-        });
-        let mut l = unit.clone();
-        l.threshold = POLISH_CUTOFF * threshold;
-        l.sigma_max = POLISH_SIGMA * threshold;
-        l.outlier_loss *= threshold;
-        (l.lut, l.wlut, l.lut_scale, l.wlut_scale) = (lut, wlut, threshold, 1.0 / threshold);
-        l
-    }
-
-    /// `w(r)` by linear interpolation in `r²` of a table of 8193 exact values; zero beyond τ.
-    pub fn weight_fast(&self, r: f64) -> f64 {
-        if !(r <= self.threshold) {
-            return 0.0;
-        }
-        let u = (r / self.threshold).powi(2) * LUT_N as f64;
-        let j = (u as usize).min(LUT_N - 1);
-        let f = u - j as f64;
-        self.wlut_scale * (self.wlut[j] + f * (self.wlut[j + 1] - self.wlut[j]))
-    }
-
-    /// `ρ(r)` by linear interpolation in `r²` of a table of 8193 exact values (absolute deviation
-    /// from [`MagsacLoss::loss`] below 1e-6 · ρ(τ)); used for scoring inside the RANSAC loop.
-    pub fn loss_fast(&self, r: f64) -> f64 {
-        if !(r <= self.threshold) {
-            return self.outlier_loss;
-        }
-        let u = (r / self.threshold).powi(2) * LUT_N as f64;
-        let j = (u as usize).min(LUT_N - 1);
-        let f = u - j as f64;
-        self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
-    }
-
-    /// [`MagsacLoss::loss_fast`] of the squared residual `r2 = r²` (no square root; NaN counts
-    /// as an outlier).
-    #[inline]
-    pub fn loss_fast_sq(&self, r2: f64) -> f64 {
-        let t2 = self.threshold * self.threshold;
-        if !(r2 <= t2) {
-            return self.outlier_loss;
-        }
-        let u = r2 / t2 * LUT_N as f64;
-        let j = (u as usize).min(LUT_N - 1);
-        let f = u - j as f64;
-        self.lut_scale * (self.lut[j] + f * (self.lut[j + 1] - self.lut[j]))
-    }
-
-    /// [`MagsacLoss::loss_fast_sq`] of `r² = num2 / den` (`den > 0`; otherwise an outlier), without
-    /// the division for the outliers: `r² > τ²` is tested as `num2 > τ² den` (most residuals of a bad
-    /// model, the common case in RANSAC scoring).
-    #[inline]
-    pub fn loss_fast_ratio(&self, num2: f64, den: f64) -> f64 {
-        let t2 = self.threshold * self.threshold;
-        if !(den > 0.0 && num2 <= t2 * den) {
-            return self.outlier_loss;
-        }
-        self.loss_fast_sq(num2 / den)
-    }
-
-    /// `Σᵢ ρ(rᵢ)` by [`MagsacLoss::loss_fast`].
-    pub fn total_fast(&self, res: &[f64]) -> f64 {
-        res.iter().map(|&r| self.loss_fast(r)).sum()
-    }
-
-    /// `ρ(r)`, `r ≥ 0` in pixels.
-    pub fn loss(&self, r: f64) -> f64 {
-        if !(r <= self.threshold) {
-            return self.outlier_loss;
-        }
-        let s2 = self.sigma_max * self.sigma_max;
-        let x = r * r / (2.0 * s2);
-        let v = s2 / 2.0 * lower_gamma((self.nu + 1.0) / 2.0, x)
-            + r * r / 4.0 * (upper_gamma((self.nu - 1.0) / 2.0, x) - self.upper_k);
-        v * 2f64.powf((self.nu + 1.0) / 2.0) / self.sigma_max
-    }
-
-    /// `w(r)`, zero beyond τ.
-    pub fn weight(&self, r: f64) -> f64 {
-        if !(r <= self.threshold) {
-            return 0.0;
-        }
-        let x = r * r / (2.0 * self.sigma_max * self.sigma_max);
-        (self.c * 2f64.powf((self.nu - 1.0) / 2.0) / self.sigma_max
-            * (upper_gamma((self.nu - 1.0) / 2.0, x) - self.upper_k))
-            .max(0.0)
-    }
-}
-
-// ---- residuals -------------------------------------------------------------------------------
-
-/// Sampson distance (pixels, not squared) of `x̃1ᵀ F x̃0 = 0`:
-/// `|x̃1ᵀFx̃0| / sqrt((Fx̃0)₁² + (Fx̃0)₂² + (Fᵀx̃1)₁² + (Fᵀx̃1)₂²)`.
-pub fn sampson(f: &Mat3, a: &Point, b: &Point) -> f64 {
-    let fa = linalg::mul_vec(f, &[a[0], a[1], 1.0]);
-    let ftb = linalg::mul_vec(&linalg::transpose(f), &[b[0], b[1], 1.0]);
-    let num = b[0] * fa[0] + b[1] * fa[1] + fa[2];
-    let den = fa[0] * fa[0] + fa[1] * fa[1] + ftb[0] * ftb[0] + ftb[1] * ftb[1];
-    if den > 0.0 {
-        num.abs() / den.sqrt()
-    } else {
-        f64::INFINITY
-    }
-}
 
 /// Transfer distance `‖x1 − π(H x̃0)‖` (pixels); ∞ when `H x̃0` is at infinity.
 pub fn transfer(h: &Mat3, a: &Point, b: &Point) -> f64 {
@@ -483,6 +125,8 @@ struct Scratch {
     models: Vec<Mat3>,
 }
 
+/// One estimation: the correspondences in pixels and in the model's coordinates, the scoring loss
+/// and the calibrations.
 struct Problem<'a> {
     kind: ModelKind,
     px0: &'a [Point],
@@ -500,19 +144,21 @@ struct Problem<'a> {
 }
 
 impl Problem<'_> {
+    /// The model in pixels: `F = K1⁻ᵀ E K0⁻¹` for E, else the model itself.
     fn pixel_model(&self, m: &Mat3) -> Mat3 {
         match self.kind {
-            ModelKind::Essential => linalg::mul(&linalg::mul(&linalg::transpose(&self.k1i), m), &self.k0i),
+            ModelKind::Essential => epipolar::fundamental_from_essential_inv(m, &self.k0i, &self.k1i),
             _ => *m,
         }
     }
+    /// Residual of `m` per correspondence (pixels; NaN counts as ∞) into `out` (cleared first).
     fn residuals(&self, m: &Mat3, out: &mut Vec<f64>) {
         out.clear();
         let pm = self.pixel_model(m);
         for i in 0..self.px0.len() {
             let r = match self.kind {
                 ModelKind::Homography => transfer(&pm, &self.px0[i], &self.px1[i]),
-                _ => sampson(&pm, &self.px0[i], &self.px1[i]),
+                _ => epipolar::sampson(&pm, &self.px0[i], &self.px1[i]),
             };
             out.push(if r.is_nan() { f64::INFINITY } else { r });
         }
@@ -541,14 +187,9 @@ impl Problem<'_> {
                     &y1[start..start + len],
                 );
                 for j in 0..len {
-                    let fa0 = f[0][0] * ax[j] + f[0][1] * ay[j] + f[0][2];
-                    let fa1 = f[1][0] * ax[j] + f[1][1] * ay[j] + f[1][2];
-                    let fa2 = f[2][0] * ax[j] + f[2][1] * ay[j] + f[2][2];
-                    let fb0 = f[0][0] * bx[j] + f[1][0] * by[j] + f[2][0];
-                    let fb1 = f[0][1] * bx[j] + f[1][1] * by[j] + f[2][1];
-                    let num = bx[j] * fa0 + by[j] * fa1 + fa2;
-                    num2[j] = num * num;
-                    den[j] = fa0 * fa0 + fa1 * fa1 + fb0 * fb0 + fb1 * fb1;
+                    let terms = EpipolarTerms::new(f, &[ax[j], ay[j]], &[bx[j], by[j]]);
+                    num2[j] = terms.e * terms.e;
+                    den[j] = terms.sampson_den();
                 }
                 for j in 0..len {
                     l += self.loss.loss_fast_ratio(num2[j], den[j]);
@@ -561,10 +202,7 @@ impl Problem<'_> {
             return Some(l);
         }
         for i in 0..self.px0.len() {
-            let r = match self.kind {
-                ModelKind::Homography => transfer(&pm, &self.px0[i], &self.px1[i]),
-                _ => sampson(&pm, &self.px0[i], &self.px1[i]),
-            };
+            let r = transfer(&pm, &self.px0[i], &self.px1[i]);
             l += self.loss.loss_fast(if r.is_nan() { f64::INFINITY } else { r });
             if l >= bound {
                 return None;
@@ -651,7 +289,7 @@ impl Problem<'_> {
     }
 
     /// The plane-induced essential hypotheses of an essential model with residuals `res` (see the
-    /// module documentation): the homography of its inliers (`r ≤ τ`, pixels) by MAGSAC++ with
+    /// [module documentation](super)): the homography of its inliers (`r ≤ τ`, pixels) by MAGSAC++ with
     /// threshold [`PLANAR_THRESHOLD`]` · τ` and [`PLANAR_ITERATIONS`] iterations (σ-consensus++ only on
     /// the final model, 10 steps), decomposed in calibrated coordinates (`K1⁻¹ H K0`) into its two
     /// essential matrices `[t]ₓ R` (unit Frobenius norm, largest entry positive), each with its
@@ -691,7 +329,7 @@ impl Problem<'_> {
         )
     }
 
-    /// The near-planar competition (see the module documentation) for the polished essential model
+    /// The near-planar competition (see the [module documentation](super)) for the polished essential model
     /// `e` (MAGSAC++ loss `l`, residuals `res`): each plane-induced pose of [`Problem::planar_essentials`]
     /// is polished like `e` ([`Problem::polish_essential`]); the lowest polishing loss among the
     /// contenders wins (`e` itself when the plane holds fewer than [`PLANAR_CONTENDER`] of its
@@ -761,13 +399,9 @@ impl Problem<'_> {
         let mut w = w.to_vec();
         if self.kind != ModelKind::Homography {
             let f = self.pixel_model(cur);
-            let ft = linalg::transpose(&f);
             for i in 0..w.len() {
                 if w[i] > 0.0 {
-                    let (a, b) = (&self.px0[i], &self.px1[i]);
-                    let fa = linalg::mul_vec(&f, &[a[0], a[1], 1.0]);
-                    let fb = linalg::mul_vec(&ft, &[b[0], b[1], 1.0]);
-                    let den = fa[0] * fa[0] + fa[1] * fa[1] + fb[0] * fb[0] + fb[1] * fb[1];
+                    let den = EpipolarTerms::new(&f, &self.px0[i], &self.px1[i]).sampson_den();
                     w[i] = if den > 0.0 && den.is_finite() { w[i] / den } else { 0.0 };
                 }
             }
@@ -811,14 +445,9 @@ fn polish(prob: &Problem<'_>, model: Mat3, l: f64, mut res: Vec<f64>, iters: usi
     (cur, cur_l)
 }
 
-/// Calibration matrix `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
-pub fn intrinsics(fx: f64, fy: f64, cx: f64, cy: f64) -> Mat3 {
-    [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
-}
-
 /// Robustly estimates `kind` from pixel correspondences `x0[i] ↔ x1[i]` (`[x, y]`, pixels) with
 /// MAGSAC++. `k` = `(K0, K1)` is required for [`ModelKind::Essential`] and ignored otherwise.
-/// Returns `Ok(None)` when no model with enough support exists (see the module documentation).
+/// Returns `Ok(None)` when no model with enough support exists (see the [module documentation](super)).
 pub fn estimate(
     kind: ModelKind,
     x0: &[Point],
@@ -867,12 +496,11 @@ pub fn estimate(
     let (Some(k0i), Some(k1i)) = (linalg::inverse(&k0), linalg::inverse(&k1)) else {
         return Err(Error::invalid("intrinsics", "K0 or K1 is singular or non-finite"));
     };
-    let norm = |ki: &Mat3, p: &Point| {
-        let v = linalg::mul_vec(ki, &[p[0], p[1], 1.0]);
-        [v[0] / v[2], v[1] / v[2]]
-    };
     let (c0, c1) = if kind == ModelKind::Essential {
-        (x0.iter().map(|p| norm(&k0i, p)).collect(), x1.iter().map(|p| norm(&k1i, p)).collect())
+        (
+            x0.iter().map(|p| epipolar::calibrate(&k0i, p)).collect(),
+            x1.iter().map(|p| epipolar::calibrate(&k1i, p)).collect(),
+        )
     } else {
         (x0.to_vec(), x1.to_vec())
     };

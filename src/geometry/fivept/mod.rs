@@ -11,13 +11,13 @@
 //!    subtracting z times the row of `x²` from that of `x²z` (and likewise for y², xy) leaves three
 //!    equations linear in `(x, y, 1)` with coefficients polynomial in z: `B(z) [x, y, 1]ᵀ = 0`,
 //!    degrees (3, 3, 4) per row.
-//! 4. `det B(z)` has degree 10; its real roots ([`super::poly::real_roots`]) give z, the null
+//! 4. `det B(z)` has degree 10; its real roots (`poly::real_roots`) give z, the null
 //!    vector of `B(z)` (the largest cross product of two rows) gives x and y.
 //!
 //! 5. Each (x, y, z) is polished by Gauss–Newton on the 10 cubic equations and kept only when it
 //!    solves them (relative residual ≤ 1e-9); near-double roots of the polynomial are candidates
 //!    too, and when one of them fails the sample falls back to the action matrix (faer eigen).
-//!    Inside RANSAC (`fallback` false) the roots come from [`super::poly::real_roots_sturm`]
+//!    Inside RANSAC (`fallback` false) the roots come from `poly::real_roots_sturm`
 //!    instead, without near-double candidates, and a root whose (x, y, z) already solves the
 //!    system to the acceptance tolerance is not polished (together ~1.5× faster; the true E is
 //!    missed to 1e-7 on 12 of 20 000 random exact samples, to 1e-5 on 1).
@@ -25,10 +25,15 @@
 //! Everything lives in fixed-size stack arrays (except the rare fallback). Degenerate samples
 //! (rank-deficient `A`, a singular elimination block) give no solutions. On 100 000 random exact
 //! samples the true E is missed (no solution within 1e-7) in 4 cases, the action-matrix reference
-//! in 21 (`tests/geometry_solvers.rs`).
+//! (`action`, the fallback's solver) in 21 (`five_point_recovery_rate` in the solvers' tests
+//! checks 20 000 of them).
 
-use super::linalg::{self, Mat3};
+mod action;
+
+use super::linalg::{self, Mat3, Point};
 use super::poly;
+
+pub(crate) use action::essential_from_basis_action;
 
 /// Exponents (x, y, z) of the 20 monomials, in the elimination order of the module documentation.
 const MONO: [[u8; 3]; 20] = [
@@ -121,7 +126,7 @@ fn quad_axpy(acc: &mut Quad, a: &Quad, s: f64) {
 
 /// Orthonormal basis of the null space of the 5×9 matrix with rows `a` (Householder QR of `aᵀ`),
 /// or `None` when `a` is numerically rank-deficient (`|R_kk| ≤ 1e-12 · max row norm`).
-pub fn null_space_5x9(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
+fn null_space_5x9(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
     let mut cols = *a; // cols[k] is column k of Aᵀ
     let scale = a.iter().map(|r| r.iter().map(|v| v * v).sum::<f64>()).fold(0.0f64, f64::max).sqrt();
     if !(scale > 0.0 && scale.is_finite()) {
@@ -165,7 +170,7 @@ pub fn null_space_5x9(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
 }
 
 /// The 5 epipolar rows `x̃1ᵀ E x̃0 = 0` (coefficients of E row-major) of calibrated points.
-pub fn epipolar_rows(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> [[f64; 9]; 5] {
+fn epipolar_rows(x0: &[Point; 5], x1: &[Point; 5]) -> [[f64; 9]; 5] {
     let mut a = [[0.0; 9]; 5];
     for i in 0..5 {
         let p = [x0[i][0], x0[i][1], 1.0];
@@ -295,7 +300,7 @@ fn polish(m: &[[f64; 20]; 10], m_norm: f64, mut p: [f64; 3]) -> ([f64; 3], bool)
 ///
 /// With `fallback` false the rare action-matrix fallback is skipped (inside RANSAC a missed
 /// solution of an ill-conditioned sample costs nothing but that sample).
-pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 10]) -> usize {
+pub(crate) fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 10]) -> usize {
     // E entries as linear polynomials in x, y, z.
     let mut e = [[[0.0f64; 4]; 3]; 3];
     for i in 0..3 {
@@ -488,7 +493,7 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
     if near_failed && fallback {
         // A cluster of solutions the rounded polynomial cannot separate (rare): the action matrix.
         let basis: Vec<Mat3> = basis.iter().map(|v| linalg::from_row_major(v)).collect();
-        let sols = super::solvers::essential_from_basis_action(&basis);
+        let sols = essential_from_basis_action(&basis);
         let n = sols.len().min(out.len());
         out[..n].copy_from_slice(&sols[..n]);
         return n;
@@ -496,9 +501,16 @@ pub fn solve_from_basis(basis: &[[f64; 9]; 4], fallback: bool, out: &mut [Mat3; 
     count
 }
 
-/// 5-point essential matrices of a minimal sample (calibrated coordinates) into `out`; returns
-/// their number (0 for a degenerate sample). `fallback`: see [`solve_from_basis`].
-pub fn essential_5pt_minimal(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5], fallback: bool, out: &mut [Mat3; 10]) -> usize {
+/// 5-point essential matrices of a minimal sample into `out`, allocation-free; returns their
+/// number (0 for a degenerate sample or a non-finite coordinate). Input: 5 correspondences
+/// `x0[i] ↔ x1[i]` in calibrated coordinates. Output: `out[..n]`, each with singular values
+/// ∝ (1, 1, 0), unit Frobenius norm, largest entry positive.
+///
+/// `fallback` true is the solver of [`super::solvers::essential_5pt`] (near-double roots are
+/// candidates, and a sample they leave unresolved is solved again by the action matrix); false is
+/// the RANSAC variant of the module documentation (step 5), ~1.5× faster and very rarely missing
+/// the true E of an ill-conditioned sample.
+pub fn essential_5pt_minimal(x0: &[Point; 5], x1: &[Point; 5], fallback: bool, out: &mut [Mat3; 10]) -> usize {
     if !x0.iter().chain(x1).all(|p| p[0].is_finite() && p[1].is_finite()) {
         return 0;
     }

@@ -8,16 +8,16 @@
 //! `F = K1⁻ᵀ E K0⁻¹` (`sᵢ = x̃1ᵀ F x̃0 / √((F x̃0)₁² + (F x̃0)₂² + (Fᵀ x̃1)₁² + (Fᵀ x̃1)₂²)`) and `ρ` the
 //! MAGSAC++ loss ([`MagsacLoss`]). Minimised by Levenberg–Marquardt on iteratively re-weighted
 //! normal equations: with the MAGSAC++ weights `wᵢ = w(|sᵢ|)` (∝ ρ'(s)/s, see
-//! [`super::magsac`]), the step solves `(JᵀWJ + λ diag(JᵀWJ)) δ = −JᵀW s` with the analytic
+//! [`super`]), the step solves `(JᵀWJ + λ diag(JᵀWJ)) δ = −JᵀW s` with the analytic
 //! Jacobian `J = ∂s/∂(ω, δ)`; a step is accepted only when it lowers the cost (so the cost never
 //! increases), λ is divided by 10 on success and multiplied by 10 on failure; it stops when a step
-//! lowers the cost by less than [`CONVERGED`] (relative), when no step does, or after the given
+//! lowers the cost by less than `CONVERGED` = 1e-6 (relative), when no step does, or after the given
 //! number of accepted steps.
 
-use super::linalg::{self, Mat3};
-use super::magsac::MagsacLoss;
-use super::pose;
-use super::solvers::Point;
+use super::loss::MagsacLoss;
+use crate::geometry::epipolar::{self, EpipolarTerms};
+use crate::geometry::linalg::{self, Mat3, Point};
+use crate::geometry::pose;
 
 /// Relative cost decrease below which an accepted step ends the refinement. Later steps of the
 /// re-weighted problem keep shaving off ever smaller amounts (at 1e-10 the local optimisation used all
@@ -28,7 +28,9 @@ const CONVERGED: f64 = 1e-6;
 /// Outcome of [`refine_essential`].
 #[derive(Debug, Clone, Copy)]
 pub struct RefineStats {
+    /// `Σ ρ(|sᵢ|)` at the input pose.
     pub initial_cost: f64,
+    /// `Σ ρ(|sᵢ|)` at the returned pose (never above `initial_cost`).
     pub final_cost: f64,
     /// Accepted steps.
     pub iterations: usize,
@@ -43,43 +45,26 @@ fn tangent_basis(t: &[f64; 3]) -> ([f64; 3], [f64; 3]) {
     (b1, linalg::cross(t, &b1))
 }
 
-/// Terms of the signed Sampson distance `x̃1ᵀ F x̃0 / √D`: `(l = F x̃0, m = Fᵀ x̃1, C = x̃1ᵀ F x̃0, D)`
-/// with `D = l₁² + l₂² + m₁² + m₂²` (squared: the cost needs only `C² / D`, the Jacobian takes the root).
-#[inline]
-fn sampson_terms(f: &Mat3, a: &Point, b: &Point) -> ([f64; 3], [f64; 3], f64, f64) {
-    let l = [
-        f[0][0] * a[0] + f[0][1] * a[1] + f[0][2],
-        f[1][0] * a[0] + f[1][1] * a[1] + f[1][2],
-        f[2][0] * a[0] + f[2][1] * a[1] + f[2][2],
-    ];
-    let m = [
-        f[0][0] * b[0] + f[1][0] * b[1] + f[2][0],
-        f[0][1] * b[0] + f[1][1] * b[1] + f[2][1],
-        f[0][2] * b[0] + f[1][2] * b[1] + f[2][2],
-    ];
-    let c = b[0] * l[0] + b[1] * l[1] + l[2];
-    (l, m, c, l[0] * l[0] + l[1] * l[1] + m[0] * m[0] + m[1] * m[1])
-}
-
+/// The correspondences of the cost and the calibrations that map E to the pixel F.
 struct Pixels<'a> {
     x0: &'a [Point],
     x1: &'a [Point],
     idx: &'a [usize],
     k0i: Mat3,
-    k1it: Mat3,
+    k1i: Mat3,
 }
 
 impl Pixels<'_> {
     fn f_of(&self, e: &Mat3) -> Mat3 {
-        linalg::mul(&linalg::mul(&self.k1it, e), &self.k0i)
+        epipolar::fundamental_from_essential_inv(e, &self.k0i, &self.k1i)
     }
     fn cost(&self, r: &Mat3, t: &[f64; 3], loss: &MagsacLoss) -> f64 {
         let f = self.f_of(&pose::essential_from_rt(r, t));
         let mut c = 0.0;
         for &i in self.idx {
             // ρ from the squared distance: no square root, and no division for outliers.
-            let (_, _, num, d2) = sampson_terms(&f, &self.x0[i], &self.x1[i]);
-            c += loss.loss_fast_ratio(num * num, d2);
+            let terms = EpipolarTerms::new(&f, &self.x0[i], &self.x1[i]);
+            c += loss.loss_fast_ratio(terms.e * terms.e, terms.sampson_den());
         }
         c
     }
@@ -138,7 +123,7 @@ pub fn refine_essential(
     t: &[f64; 3],
     max_iterations: usize,
 ) -> (Mat3, [f64; 3], RefineStats) {
-    let px = Pixels { x0, x1, idx, k0i: *k0i, k1it: linalg::transpose(k1i) };
+    let px = Pixels { x0, x1, idx, k0i: *k0i, k1i: *k1i };
     let tn = linalg::dot(t, t).sqrt();
     let (mut r, mut t) = (*r, [t[0] / tn, t[1] / tn, t[2] / tn]);
     let mut cost = px.cost(&r, &t, loss);
@@ -151,22 +136,24 @@ pub fn refine_essential(
     let gens: [Mat3; 3] =
         [linalg::skew(&[1.0, 0.0, 0.0]), linalg::skew(&[0.0, 1.0, 0.0]), linalg::skew(&[0.0, 0.0, 1.0])];
     'outer: for _ in 0..max_iterations {
-        // Derivatives of F with respect to the 5 parameters at the current pose.
+        // Derivatives of F with respect to the 5 parameters at the current pose:
+        // ∂E/∂ωₖ = [t]ₓ R Gₖ (Gₖ the generators) and ∂E/∂δⱼ = [bⱼ]ₓ R.
         let (b1, b2) = tangent_basis(&t);
-        let f = px.f_of(&pose::essential_from_rt(&r, &t));
-        let tr = linalg::mul(&linalg::skew(&t), &r);
+        let e = pose::essential_from_rt(&r, &t);
+        let f = px.f_of(&e);
         let mut df = [[[0.0; 3]; 3]; 5];
         for k in 0..3 {
-            df[k] = px.f_of(&linalg::mul(&tr, &gens[k]));
+            df[k] = px.f_of(&linalg::mul(&e, &gens[k]));
         }
-        df[3] = px.f_of(&linalg::mul(&linalg::skew(&b1), &r));
-        df[4] = px.f_of(&linalg::mul(&linalg::skew(&b2), &r));
+        df[3] = px.f_of(&pose::essential_from_rt(&r, &b1));
+        df[4] = px.f_of(&pose::essential_from_rt(&r, &b2));
         let mut h = [[0.0f64; 5]; 5];
         let mut g = [0.0f64; 5];
         for &i in idx {
             let (a, b) = (&x0[i], &x1[i]);
-            let (l, m, c, d2) = sampson_terms(&f, a, b);
-            let d = d2.sqrt();
+            let terms = EpipolarTerms::new(&f, a, b);
+            let (l, m, c) = (terms.l, terms.lt, terms.e);
+            let d = terms.sampson_den().sqrt();
             if !(d > 0.0) {
                 continue;
             }
