@@ -1,10 +1,10 @@
-//! The MAGSAC++ loss `ρ` and IRLS weight `w` (the formulas are in the parent module's
+//! The MAGSAC++ loss `ρ` and IRLS weight `w` (the formulas are in the [`magsac`](super)
 //! documentation), exact and by interpolation in tables of 8193 exact values over `r² ∈ [0, τ²]`.
 
 use super::gamma::{chi_quantile, ln_gamma, lower_gamma, upper_gamma};
 
 /// The MAGSAC++ loss `ρ(r)` and IRLS weight `w(r)` of residuals `r ≥ 0` (pixels) for a threshold τ,
-/// exact and by table (see the module documentation).
+/// exact and by table (formulas in the [module documentation](super)).
 #[derive(Debug, Clone)]
 pub struct MagsacLoss {
     /// Degrees of freedom of the residual's χ distribution, ν = 4.

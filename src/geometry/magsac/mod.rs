@@ -73,8 +73,9 @@
 //! The special functions of the loss (`gamma`), the loss and its tables ([`MagsacLoss`], `loss`),
 //! the refinement on the essential manifold ([`refine`], public: it takes any [`MagsacLoss`]) and
 //! the estimator (`estimator`: [`estimate`] and its loop); each depends only on those before it.
-//! [`intrinsics`] and [`sampson`] are the shared definitions of the two-view module, re-exported
-//! here where the estimator's callers look for them.
+//! [`intrinsics`] and [`sampson`] are defined once for the whole two-view module (with the other
+//! epipolar primitives that the metrics share) and re-exported here, next to the estimator that
+//! takes and reports them.
 
 mod estimator;
 mod gamma;
