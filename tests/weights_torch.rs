@@ -1,17 +1,18 @@
-//! Tests of the safe torch checkpoint reader (`openglue::nn::weights::torch`).
+//! Tests of the safe torch checkpoint reader through its public API (`openglue::io::torch`).
 //!
 //! Fixtures come from `scripts/make_torch_io_fixtures.py` (torch 2.15, Lightning 2.6.6); the
 //! corrupt and hostile inputs are built here, with a small zip writer and a pickle assembler.
+//! The unpickler's own tests (Python's pickles, object counts) are unit tests in
+//! src/io/torch/pickle.rs.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use openglue::io::torch::pickle::{self, ObjId, Object, Pickle};
 use openglue::io::torch::{is_zip, read_torch_checkpoint};
 use openglue::Error;
 use proptest::prelude::*;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 fn fixture_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights/torch_io")
@@ -186,61 +187,6 @@ fn project_checkpoint_matches_its_safetensors_export() {
                 assert!(a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()), "{prefix}{name}[{i}]: {a} vs {b}");
             }
         }
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// The unpickler against Python's own pickles, protocols 0-5
-// ---------------------------------------------------------------------------------------------
-
-fn canon(p: &Pickle, id: ObjId, depth: usize) -> Value {
-    assert!(depth < 64, "unexpectedly deep");
-    let all = |v: &[ObjId]| Value::Array(v.iter().map(|&i| canon(p, i, depth + 1)).collect());
-    match p.get(id) {
-        Object::None => json!({"none": true}),
-        Object::Bool(b) => json!({"bool": b}),
-        Object::Int(v) => json!({"int": v.to_string()}),
-        Object::BigInt => json!({"bigint": true}),
-        Object::Float(f) => json!({"float": format!("{:016x}", f.to_bits())}),
-        Object::Str(s) => json!({"str": s}),
-        Object::Bytes(b) => {
-            json!({"bytes": b.iter().map(|x| format!("{x:02x}")).collect::<String>()})
-        }
-        Object::List(v) => json!({"list": all(v)}),
-        Object::Tuple(v) => json!({"tuple": all(v)}),
-        Object::Set(v) => json!({"set": all(v)}),
-        Object::FrozenSet(v) => json!({"frozenset": all(v)}),
-        Object::Dict(v) => {
-            json!({"dict": v.iter().map(|&(k, x)| json!([canon(p, k, depth + 1), canon(p, x, depth + 1)])).collect::<Vec<_>>()})
-        }
-        Object::Opaque { class: Some(c) } => match p.global_name(*c) {
-            Some((m, n)) => json!({"opaque": format!("{m}.{n}")}),
-            None => json!({"opaque": "?"}),
-        },
-        other => json!({"other": other.kind()}),
-    }
-}
-
-#[test]
-fn unpickler_matches_python_for_protocols_0_to_5() {
-    let exp: Value = serde_json::from_slice(&read(&fixture_dir().join("values.json"))).unwrap();
-    let exp = exp.as_object().unwrap();
-    assert_eq!(exp.len(), 6);
-    for (file, want) in exp {
-        let data = read(&fixture_dir().join(file));
-        let p = pickle::unpickle(&data, file).unwrap_or_else(|e| panic!("{e}"));
-        let got = canon(&p, p.root(), 0);
-        if &got != want {
-            let (g, w) = (got.as_object().unwrap(), want.as_object().unwrap());
-            let gd = g["dict"].as_array().unwrap();
-            let wd = w["dict"].as_array().unwrap();
-            for (a, b) in gd.iter().zip(wd) {
-                assert_eq!(a, b, "{file}");
-            }
-            panic!("{file}: differs");
-        }
-        // Linear memory: never more objects than twice the input (plus a constant).
-        assert!(p.len() <= 2 * data.len() + 64);
     }
 }
 
@@ -695,16 +641,15 @@ fn deeply_nested_pickles() {
     let pkl = p.op(b's').s("w").tensor("0", 6, 0, &[1], &[1]).op(b's').stop();
     let sd = read_torch_checkpoint(&checkpoint(&pkl, &[("0", vec![0; 24])]), "t").unwrap();
     assert_eq!(sd.tensors.len(), 1);
-    // Self-referencing list.
-    let p = pickle::unpickle(b"\x80\x02]q\x00h\x00a.", "t").unwrap();
-    assert_eq!(p.get(p.root()), &Object::List(vec![p.root()]));
+    // A self-referencing list: the unit test pickle::tests::self_referencing_list.
 }
 
 #[test]
 fn memo_reference_bombs() {
     // Billion laughs: level k is a list holding level k-1 ten times, 9 levels deep (10^9
     // leaves if expanded). Memo references cost one index each, so this parses in
-    // microseconds with an arena the size of the input.
+    // microseconds with an arena the size of the input (arena size and unpickling time: the
+    // unit test pickle::tests::memo_reference_bombs, within 1 s; reading it here, within 1 s).
     let mut p = P::new().op(b']').put(0).mark();
     for _ in 0..10 {
         p = p.s("lol");
@@ -719,11 +664,9 @@ fn memo_reference_bombs() {
     }
     let bomb = p.op(b'0').op(b'}').s("laughs").get(9).op(b's').stop();
     let start = Instant::now();
-    let parsed = pickle::unpickle(&bomb, "t").unwrap();
-    assert!(parsed.len() < bomb.len(), "{} objects for {} bytes", parsed.len(), bomb.len());
     let sd = read_torch_checkpoint(&checkpoint(&bomb, &[]), "t").unwrap();
     assert!(sd.tensors.is_empty());
-    assert!(start.elapsed() < Duration::from_secs(2));
+    assert!(start.elapsed() < Duration::from_secs(1));
 
     // One memoised 1M-element tensor under 100 000 keys would materialise 10^11 f64s:
     // the expansion budget stops it.
@@ -736,17 +679,8 @@ fn memo_reference_bombs() {
     let start = Instant::now();
     expect_err(&checkpoint(&pkl, &[("0", storage)]), "exceeds what a");
     assert!(start.elapsed() < Duration::from_secs(5));
-
-    // A multi-megabyte global name referenced by a million REDUCEs copies nothing.
-    let long = "x".repeat(1 << 20);
-    let mut p = P::new().op(b'}').s("m").put(0).s(&long).put(1).op(0x93).put(2).op(b']').put(3).mark();
-    for _ in 0..200_000 {
-        p = p.get(2).op(b')').op(b'R');
-    }
-    let pkl = p.op(b'e').op(b'0').stop();
-    let start = Instant::now();
-    pickle::unpickle(&pkl, "t").unwrap();
-    assert!(start.elapsed() < Duration::from_secs(2));
+    // A multi-megabyte global name referenced by a million REDUCEs: the unit test
+    // pickle::tests::memo_reference_bombs.
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -775,8 +709,8 @@ proptest! {
 
     #[test]
     fn arbitrary_bytes_never_panic(data in proptest::collection::vec(any::<u8>(), 0..2048)) {
+        // The unpickler alone: pickle::tests::arbitrary_bytes_never_panic.
         let _ = read_torch_checkpoint(&data, "fuzz");
-        let _ = pickle::unpickle(&data, "fuzz");
         let mut z = b"PK\x03\x04".to_vec();
         z.extend(&data);
         let _ = read_torch_checkpoint(&z, "fuzz");
@@ -814,7 +748,7 @@ proptest! {
             let at = i.index(pkl.len());
             pkl[at] = *v;
         }
-        let _ = pickle::unpickle(&pkl, "fuzz");
+        // The unpickler alone: pickle::tests::mutated_pickles_never_panic.
         let _ = read_torch_checkpoint(&checkpoint(&pkl, &[("0", vec![0; 64])]), "fuzz");
     }
 }

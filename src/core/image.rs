@@ -21,8 +21,11 @@ pub const DEFAULT_MAX_PIXELS: u64 = 25_000_000;
 /// A grey image: row-major `(height, width)` values, pixel `(x, y)` at `pixels[y·width + x]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GrayImage {
+    /// Number of columns `W`.
     pub width: usize,
+    /// Number of rows `H`.
     pub height: usize,
+    /// The `W·H` values, row by row.
     pub pixels: Vec<f32>,
 }
 

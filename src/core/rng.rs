@@ -4,11 +4,13 @@
 //! that a seed names the same stream on every platform and in every build (no `rand` in the core:
 //! its streams may change between versions, and the WASM build should not need an entropy source).
 
-/// SplitMix64: tiny, fast, and identical everywhere.
+/// SplitMix64: tiny, fast, and identical everywhere. `SplitMix64(seed)` starts the stream of `seed`;
+/// the field is the generator's state.
 #[derive(Debug, Clone)]
 pub struct SplitMix64(pub u64);
 
 impl SplitMix64 {
+    /// The next 64 random bits (advances the state).
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
@@ -20,6 +22,7 @@ impl SplitMix64 {
     pub fn uniform(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
+    /// `lo + (hi − lo)·u` with `u` from [`SplitMix64::uniform`].
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * self.uniform()
     }

@@ -8,15 +8,19 @@ use crate::core::error::{Error, Result};
 /// f64 storages that checkpoints use, so that an f64 matcher sees the stored values unchanged.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tensor {
+    /// Dimensions, outermost first (PyTorch's `size()`); empty for a scalar.
     pub shape: Vec<usize>,
+    /// The `shape.iter().product()` values in row-major (C) order.
     pub data: Vec<f64>,
 }
 
 impl Tensor {
+    /// A tensor of `shape` holding `data` in row-major order (lengths must agree).
     pub fn new(shape: Vec<usize>, data: Vec<f64>) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Tensor { shape, data }
     }
+    /// Number of elements.
     pub fn numel(&self) -> usize {
         self.data.len()
     }
@@ -27,18 +31,22 @@ impl Tensor {
 pub struct StateDict {
     /// Where the tensors came from, used in error messages.
     pub source: String,
+    /// The tensors by key, e.g. `attention_gnn.layers.0.module.mha.in_proj_q.weight`.
     pub tensors: BTreeMap<String, Tensor>,
 }
 
 impl StateDict {
+    /// An empty state dict whose errors name `source`.
     pub fn new(source: impl Into<String>) -> Self {
         StateDict { source: source.into(), tensors: BTreeMap::new() }
     }
 
+    /// The tensor `key`, if present.
     pub fn get(&self, key: &str) -> Option<&Tensor> {
         self.tensors.get(key)
     }
 
+    /// True when the tensor `key` is present.
     pub fn contains(&self, key: &str) -> bool {
         self.tensors.contains_key(key)
     }

@@ -38,7 +38,7 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
     let reader = || {
         ImageReader::new(Cursor::new(bytes))
             .with_guessed_format()
-            .map_err(|e| err(source, format!("cannot read image: {e}")))
+            .map_err(|e| Error::io_with_source(source, format!("cannot read image: {e}"), e))
     };
     let r = reader()?;
     if r.format().is_none() {
@@ -47,7 +47,9 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
     if r.format() == Some(image::ImageFormat::Jpeg) {
         check_jpeg_complete(bytes, source)?;
     }
-    let (w, h) = r.into_dimensions().map_err(|e| err(source, format!("cannot read the image header: {e}")))?;
+    let (w, h) = r
+        .into_dimensions()
+        .map_err(|e| Error::io_with_source(source, format!("cannot read the image header: {e}"), e))?;
     let pixels = w as u64 * h as u64;
     if pixels == 0 {
         return Err(err(source, format!("image is {w}×{h}, expected at least 1×1 pixels")));
@@ -62,7 +64,9 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
     let mut limits = image::Limits::default();
     limits.max_alloc = Some((pixels * 16).max(1 << 20));
     r.limits(limits);
-    let img = r.decode().map_err(|e| err(source, format!("cannot decode image (truncated or corrupt?): {e}")))?;
+    let img = r
+        .decode()
+        .map_err(|e| Error::io_with_source(source, format!("cannot decode image (truncated or corrupt?): {e}"), e))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let gray = |r: u32, g: u32, b: u32| ((r * 9798 + g * 19235 + b * 3735 + 16384) >> 15) as f32;
     let px: Vec<f32> = match &img {
@@ -143,5 +147,27 @@ pub fn check_jpeg_complete(bytes: &[u8], source: &str) -> Result<()> {
         Ok(())
     } else {
         Err(truncated())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::image::DEFAULT_MAX_PIXELS;
+    use std::error::Error as _;
+
+    #[test]
+    fn a_decoder_error_is_kept_as_the_source() {
+        // A PNG signature followed by garbage: recognised as PNG, rejected by the decoder.
+        let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+        bytes.extend_from_slice(&[0xAB; 64]);
+        let e = decode_gray_opencv(&bytes, "bad.png", DEFAULT_MAX_PIXELS).unwrap_err();
+        let text = e.to_string();
+        assert!(text.starts_with("bad.png: cannot read the image header: "), "{text}");
+        let cause = e.source().expect("the image error is the source");
+        let image_error = cause.downcast_ref::<image::ImageError>().expect("an image::ImageError");
+        assert!(text.ends_with(&image_error.to_string()), "{text}");
+        // Errors of the crate's own checks have no source.
+        assert!(decode_gray_opencv(b"", "empty.png", DEFAULT_MAX_PIXELS).unwrap_err().source().is_none());
     }
 }

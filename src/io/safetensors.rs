@@ -3,14 +3,16 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensorError, SafeTensors, TensorView};
 
 use crate::core::error::{Error, Result};
 use crate::core::tensor::Tensor;
 
 /// The tensors of a safetensors file (widened to f64) and its `__metadata__` strings.
 pub struct SafetensorsContents {
+    /// The tensors by name, with their shapes, values row-major.
     pub tensors: BTreeMap<String, Tensor>,
+    /// The header's `__metadata__` map (empty when the file has none).
     pub metadata: HashMap<String, String>,
 }
 
@@ -26,10 +28,10 @@ pub fn looks_like_safetensors(bytes: &[u8]) -> bool {
 /// Parses a safetensors file. Integer, boolean and float tensors are widened to f64 (exact for all
 /// but 64-bit integers beyond 2^53, which are rejected).
 pub fn read_safetensors(bytes: &[u8], source: &str) -> Result<SafetensorsContents> {
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|e| Error::format(source, format!("not a valid safetensors file: {e}")))?;
-    let (_, meta) = SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::format(source, format!("not a valid safetensors file: {e}")))?;
+    let invalid =
+        |e: SafeTensorError| Error::format_with_source(source, format!("not a valid safetensors file: {e}"), e);
+    let st = SafeTensors::deserialize(bytes).map_err(invalid)?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(invalid)?;
     let metadata = meta.metadata().clone().unwrap_or_default();
     let mut tensors = BTreeMap::new();
     for (name, view) in st.iter() {
@@ -96,20 +98,26 @@ pub fn f16_to_f64(h: u16) -> f64 {
 
 /// One tensor to write: dtype, shape and little-endian bytes.
 pub struct OwnedTensor {
+    /// Element type as written to the header.
     pub dtype: Dtype,
+    /// Dimensions, outermost first.
     pub shape: Vec<usize>,
+    /// The elements in row-major order, little-endian, `dtype`'s size each.
     pub bytes: Vec<u8>,
 }
 
 impl OwnedTensor {
+    /// An F32 tensor of `shape` from its values in row-major order.
     pub fn f32(shape: Vec<usize>, values: impl IntoIterator<Item = f32>) -> Self {
         let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
         OwnedTensor { dtype: Dtype::F32, shape, bytes }
     }
+    /// An F64 tensor of `shape` from its values in row-major order.
     pub fn f64(shape: Vec<usize>, values: impl IntoIterator<Item = f64>) -> Self {
         let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
         OwnedTensor { dtype: Dtype::F64, shape, bytes }
     }
+    /// An I64 tensor of `shape` from its values in row-major order.
     pub fn i64(shape: Vec<usize>, values: impl IntoIterator<Item = i64>) -> Self {
         let bytes = values.into_iter().flat_map(|v| v.to_le_bytes()).collect();
         OwnedTensor { dtype: Dtype::I64, shape, bytes }
@@ -130,27 +138,27 @@ pub fn write_safetensors(
     let mut views = Vec::with_capacity(tensors.len());
     for (name, t) in &tensors {
         let v = TensorView::new(t.dtype, t.shape.clone(), &t.bytes)
-            .map_err(|e| Error::format("<output>", format!("tensor '{name}': {e}")))?;
+            .map_err(|e| Error::format_with_source("<output>", format!("tensor '{name}': {e}"), e))?;
         views.push((name.clone(), v));
     }
     let bytes = safetensors::tensor::serialize(views, metadata)
-        .map_err(|e| Error::format("<output>", format!("cannot serialise safetensors: {e}")))?;
+        .map_err(|e| Error::format_with_source("<output>", format!("cannot serialise safetensors: {e}"), e))?;
     sort_header(bytes)
 }
 
 /// Rewrites a serialised file's JSON header with sorted keys (re-padded with spaces to a multiple
 /// of 8 bytes, as the format's writers do); the tensor bytes and their offsets are unchanged.
 fn sort_header(bytes: Vec<u8>) -> Result<Vec<u8>> {
-    let bad = |e: String| Error::format("<output>", format!("cannot sort the safetensors header: {e}"));
+    let bad = |e: serde_json::Error| {
+        Error::format_with_source("<output>", format!("cannot sort the safetensors header: {e}"), e)
+    };
     let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let mut header: BTreeMap<String, serde_json::Value> =
-        serde_json::from_slice(&bytes[8..8 + n]).map_err(|e| bad(e.to_string()))?;
+    let mut header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n]).map_err(bad)?;
     if let Some(meta) = header.get_mut("__metadata__") {
-        let sorted: BTreeMap<String, serde_json::Value> =
-            serde_json::from_value(meta.take()).map_err(|e| bad(e.to_string()))?;
-        *meta = serde_json::to_value(sorted).map_err(|e| bad(e.to_string()))?;
+        let sorted: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta.take()).map_err(bad)?;
+        *meta = serde_json::to_value(sorted).map_err(bad)?;
     }
-    let mut text = serde_json::to_vec(&header).map_err(|e| bad(e.to_string()))?;
+    let mut text = serde_json::to_vec(&header).map_err(bad)?;
     text.resize(text.len().next_multiple_of(8), b' ');
     let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
     out.extend_from_slice(&(text.len() as u64).to_le_bytes());

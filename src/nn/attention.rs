@@ -35,16 +35,22 @@ pub const QUERY_TILE: usize = 128;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AttentionKind {
+    /// Scaled dot-product attention (OpenGlue's `softmax`).
     Softmax,
+    /// Linear attention with `φ(x) = elu(x) + 1` (OpenGlue's `linear`).
     Linear,
+    /// FAVOR+ with generalised ReLU features (OpenGlue's `favor_relu`).
     FavorRelu,
+    /// FAVOR+ with positive softmax features (OpenGlue's `favor_softmax`).
     FavorSoftmax,
 }
 
 impl AttentionKind {
+    /// Every kind, in the order of OpenGlue's config names.
     pub const ALL: [AttentionKind; 4] =
         [AttentionKind::Softmax, AttentionKind::Linear, AttentionKind::FavorRelu, AttentionKind::FavorSoftmax];
 
+    /// OpenGlue's config name: `softmax`, `linear`, `favor_relu` or `favor_softmax`.
     pub fn name(self) -> &'static str {
         match self {
             AttentionKind::Softmax => "softmax",
@@ -54,6 +60,7 @@ impl AttentionKind {
         }
     }
 
+    /// The kind with OpenGlue's config name `name` (see [`AttentionKind::name`]).
     pub fn from_name(name: &str) -> Result<AttentionKind> {
         AttentionKind::ALL.into_iter().find(|k| k.name() == name).ok_or_else(|| {
             Error::Config(format!(
@@ -71,7 +78,9 @@ impl AttentionKind {
 /// One layer's attention function.
 #[derive(Debug, Clone)]
 pub struct Attention<T> {
+    /// The attention function.
     pub kind: AttentionKind,
+    /// Number of heads `H`; `D` is a multiple of it.
     pub heads: usize,
     /// FAVOR+ random features `(K, dh)`, shared by all heads; `None` for softmax and linear.
     pub projection: Option<Array2<T>>,

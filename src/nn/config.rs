@@ -22,22 +22,32 @@ use crate::nn::attention::AttentionKind;
 /// Everything needed to build and run a matcher.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MatcherConfig {
+    /// Descriptor width `D`, kept by the positional encoding and every GNN layer.
     pub descriptor_dim: usize,
+    /// Number of (self, cross) layer pairs of the GNN.
     pub num_stages: usize,
+    /// Attention heads per layer; they divide `D`.
     pub num_heads: usize,
+    /// The attention function of every layer.
     pub attention: AttentionKind,
+    /// OpenGlue's `use_offset`: the layers' FFN sees `[x − m; m]` instead of `[x; m]`.
     pub use_offset: bool,
+    /// Residual mixing of the projected and the local descriptors (`mix_coefs` present).
     pub residual: bool,
+    /// The LAF geometry fed to the positional encoder.
     pub side_info: SideInfoMethod,
     /// Hidden widths of the positional encoder (OpenGlue default `[32, 64, 128]`).
     pub encoder_hidden: Vec<usize>,
     /// OpenGlue's `log_transform_response`: use `log(response + 0.1)`.
     #[serde(default)]
     pub log_response: bool,
+    /// Sinkhorn iterations (OpenGlue default 20).
     #[serde(default = "default_iters")]
     pub sinkhorn_iters: usize,
+    /// Sinkhorn regularisation: scores and dustbin score are divided by it (default 1).
     #[serde(default = "default_reg")]
     pub sinkhorn_reg: f64,
+    /// A mutual match is kept when `exp(log_assignment)` exceeds this (default 0.2; see [`crate::nn::matches`]).
     #[serde(default = "default_threshold")]
     pub match_threshold: f64,
 }
@@ -55,11 +65,17 @@ fn default_threshold() -> f64 {
 /// Settings a user gives explicitly; `None` leaves the stored or default value.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ConfigHints {
+    /// [`MatcherConfig::attention`]; FAVOR weights accept only the FAVOR kinds.
     pub attention: Option<AttentionKind>,
+    /// [`MatcherConfig::num_heads`]; with FAVOR weights it must match the projection's width.
     pub num_heads: Option<usize>,
+    /// [`MatcherConfig::use_offset`].
     pub use_offset: Option<bool>,
+    /// [`MatcherConfig::log_response`].
     pub log_response: Option<bool>,
+    /// [`MatcherConfig::match_threshold`].
     pub match_threshold: Option<f64>,
+    /// [`MatcherConfig::sinkhorn_iters`].
     pub sinkhorn_iters: Option<usize>,
 }
 

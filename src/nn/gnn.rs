@@ -26,12 +26,19 @@ use crate::nn::layers::{matrix_from, Conv1x1, FeedForward};
 /// One message-passing layer (OpenGlue's `ResidualAttentionMessagePropagation`).
 #[derive(Debug, Clone)]
 pub struct MessageLayer<T> {
+    /// `W_q, b_q`: `(D, D)` query projection (`mha.in_proj_q`).
     pub in_proj_q: Conv1x1<T>,
+    /// `W_k, b_k`: `(D, D)` key projection (`mha.in_proj_k`).
     pub in_proj_k: Conv1x1<T>,
+    /// `W_v, b_v`: `(D, D)` value projection (`mha.in_proj_v`).
     pub in_proj_v: Conv1x1<T>,
+    /// `W_o, b_o`: `(D, D)` projection of the concatenated heads (`mha.out_proj`).
     pub out_proj: Conv1x1<T>,
+    /// The multi-head attention function (with its FAVOR projection, if any).
     pub attention: Attention<T>,
+    /// `FFN` of the module docs, widths `[2D, 2D, D]` (`fc`).
     pub ffn: FeedForward<T>,
+    /// Feed `[x − m; m]` instead of `[x; m]` to the FFN.
     pub use_offset: bool,
 }
 
@@ -86,10 +93,12 @@ impl<T: Real> MessageLayer<T> {
 /// The whole GNN: `layers[2s]` is stage `s`'s self layer, `layers[2s + 1]` its cross layer.
 #[derive(Debug, Clone)]
 pub struct AttentionalGnn<T> {
+    /// `2·num_stages` layers, self and cross alternating.
     pub layers: Vec<MessageLayer<T>>,
 }
 
 impl<T: Real> AttentionalGnn<T> {
+    /// Loads `attention_gnn.layers.{l}.module.*` for `l < 2·num_stages`, width `d`.
     pub fn load(
         sd: &StateDict,
         num_stages: usize,

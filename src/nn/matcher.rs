@@ -33,12 +33,17 @@ use crate::nn::weights::load_weights;
 /// An OpenGlue matcher with its weights, computing in `T`.
 #[derive(Debug, Clone)]
 pub struct OpenGlue<T> {
+    /// The configuration the weights were loaded with.
     pub config: MatcherConfig,
+    /// The positional encoder of step 2, widths `[3 + geometry, encoder_hidden…, D]`.
     pub positional_encoder: FeedForward<T>,
+    /// The attentional GNN of step 3.
     pub gnn: AttentionalGnn<T>,
+    /// The `(D, D)` projection of step 4.
     pub linear_proj: Conv1x1<T>,
     /// `sigmoid(mix_coefs)` per channel, when residual mixing is on.
     pub mix_alpha: Option<Array1<T>>,
+    /// The learned score of the dustbin row and column (step 6).
     pub dustbin_score: T,
 }
 
@@ -47,6 +52,7 @@ pub struct OpenGlue<T> {
 pub struct MatchOutput<T> {
     /// `(M+1, N+1)`.
     pub log_assignment: Array2<T>,
+    /// The matches extracted from it with the config's threshold.
     pub matches: Matches,
 }
 

@@ -19,7 +19,9 @@ pub struct Matches {
     pub matches0: Vec<i64>,
     /// For each keypoint of image 0, `exp(max log-assignment)` if its argmax is mutual, else 0.
     pub matching_scores0: Vec<f64>,
+    /// For each keypoint of image 1, the index of its match in image 0 or −1.
     pub matches1: Vec<i64>,
+    /// For each keypoint of image 1, its mutual partner's `matching_scores0`, else 0.
     pub matching_scores1: Vec<f64>,
 }
 

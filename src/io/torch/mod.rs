@@ -15,13 +15,13 @@
 //! # Safety
 //!
 //! Loading a checkpoint with `torch.load(weights_only=False)` runs arbitrary code. This reader
-//! runs none: the [`pickle`] module interprets opcodes as data only, never imports or calls
-//! anything, and recognises tensors by the exact module and name of the rebuild functions.
-//! Everything outside the state dict (optimizer states, schedulers, callbacks, loops,
-//! OmegaConf hyper-parameters, ...) is parsed into inert placeholders and never materialised.
-//! The code is safe Rust with no file system, threads or recursion over the input, and every
-//! size is bounded: zip offsets and lengths are checked against the buffer, pickle memory is
-//! linear in the pickle's length (see [`pickle`]), tensor sizes are multiplied with overflow
+//! runs none: its unpickler (the crate-internal `pickle` module) interprets opcodes as data only,
+//! never imports or calls anything, and recognises tensors by the exact module and name of the
+//! rebuild functions. Everything outside the state dict (optimizer states, schedulers,
+//! callbacks, loops, OmegaConf hyper-parameters, ...) is parsed into inert placeholders and
+//! never materialised. The code is safe Rust with no file system, threads or recursion over the
+//! input, and every size is bounded: zip offsets and lengths are checked against the buffer,
+//! pickle memory is linear in the pickle's length, tensor sizes are multiplied with overflow
 //! checks and must fit inside their storage, and the storage must fit inside its zip entry.
 //! Elements are widened to f64, so the output can be larger than the input; the total number of
 //! elements materialised is capped at `4 × file length + 2^20`, which any checkpoint whose
@@ -32,7 +32,7 @@
 //! protocol-5 out-of-band buffers, and complex, quantized, sparse or meta tensors in the
 //! state dict.
 
-pub mod pickle;
+pub(crate) mod pickle;
 mod zip;
 
 use std::collections::HashMap;

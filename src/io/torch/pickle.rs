@@ -45,7 +45,7 @@ pub const MAX_NDIM: usize = 64;
 /// How deep `_rebuild_from_type_v2(func, ...)` may nest rebuild functions inside each other.
 const MAX_REBUILD_NESTING: usize = 4;
 
-/// Element types of tensor storages.
+/// Element types of tensor storages, named as [`DType::name`] gives them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
     F64,
@@ -66,6 +66,7 @@ pub enum DType {
 }
 
 impl DType {
+    /// Bytes per element.
     pub fn size(self) -> usize {
         match self {
             DType::F64 | DType::I64 | DType::U64 => 8,
@@ -75,6 +76,7 @@ impl DType {
         }
     }
 
+    /// The `torch.<dtype>` name, for messages.
     pub fn name(self) -> &'static str {
         match self {
             DType::F64 => "float64",
@@ -143,6 +145,7 @@ pub struct Storage {
     pub key: ObjId,
     /// Element type of the storage class (`UntypedStorage` counts bytes, as `U8`).
     pub dtype: DType,
+    /// Number of elements (of `dtype`) in the storage.
     pub numel: u64,
 }
 
@@ -166,33 +169,47 @@ pub struct TensorMeta {
 /// An object of the unpickled graph.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Object {
+    /// Python's `None`.
     None,
+    /// `True` or `False`.
     Bool(bool),
+    /// An integer in the i64 range.
     Int(i64),
     /// An integer outside the i64 range; its value is not kept.
     BigInt,
+    /// A Python float.
     Float(f64),
+    /// A `str` (or a protocol-0/1 string that is valid UTF-8).
     Str(String),
     /// `bytes`, `bytearray`, or a protocol-0/1 string that is not valid UTF-8.
     Bytes(Vec<u8>),
+    /// A list's elements.
     List(Vec<ObjId>),
+    /// A tuple's elements.
     Tuple(Vec<ObjId>),
     /// `dict` and `collections.OrderedDict`, entries in insertion order (duplicates kept; the
     /// last one wins, as in Python).
     Dict(Vec<(ObjId, ObjId)>),
+    /// A set's elements, in pickle order.
     Set(Vec<ObjId>),
+    /// A frozenset's elements, in pickle order.
     FrozenSet(Vec<ObjId>),
-    /// A global reference, never resolved: ids of the [`Object::Str`] module and name.
+    /// A global reference, never resolved.
     Global {
+        /// An [`Object::Str`]: the module (Python 2 names mapped as Python's `fix_imports` does).
         module: ObjId,
+        /// An [`Object::Str`]: the name inside the module.
         name: ObjId,
     },
     /// The inert result of calling or instantiating `class` (a [`Object::Global`] or any other
     /// object), or of an extension code / non-storage persistent id when `class` is `None`.
     Opaque {
+        /// What was called or instantiated.
         class: Option<ObjId>,
     },
+    /// A storage persistent id.
     Storage(Storage),
+    /// A tensor rebuild call, validated.
     Tensor(TensorMeta),
     /// Something meant to be a storage or tensor whose description is malformed or
     /// unsupported. It only becomes an error if the caller asks for that tensor.
@@ -232,6 +249,7 @@ pub struct Pickle {
 }
 
 impl Pickle {
+    /// The unpickled object (what STOP popped).
     pub fn root(&self) -> ObjId {
         self.root
     }
@@ -241,26 +259,12 @@ impl Pickle {
         &self.objects[id]
     }
 
-    /// Number of objects in the arena.
-    pub fn len(&self) -> usize {
-        self.objects.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.objects.is_empty()
-    }
-
     /// The string `id`, if it is one.
     pub fn as_str(&self, id: ObjId) -> Option<&str> {
         match self.get(id) {
             Object::Str(s) => Some(s),
             _ => None,
         }
-    }
-
-    /// The (module, name) of a global.
-    pub fn global_name(&self, id: ObjId) -> Option<(&str, &str)> {
-        global_name(&self.objects, id)
     }
 
     /// The ints of a tuple, if `id` is a tuple of ints.
@@ -278,13 +282,9 @@ impl Pickle {
     }
 }
 
-/// Unpickles `data`. `source` names the file in errors.
-pub fn unpickle(data: &[u8], source: &str) -> Result<Pickle> {
-    unpickle_in(data, source, "pickle")
-}
-
-/// Unpickles `data`; errors read "<source>: <context>: pickle opcode 0x.. (NAME) at byte offset N: ...".
-pub(crate) fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pickle> {
+/// Unpickles `data`. `source` names the file and `context` the place in it (a zip entry) in
+/// errors, which read `"<source>: <context>: pickle opcode 0x.. (NAME) at byte offset N: ..."`.
+pub fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pickle> {
     let mut m = Machine {
         data,
         pos: 0,
@@ -1356,4 +1356,189 @@ fn raw_unicode_escape_decode(s: &[u8]) -> R<String> {
         i += 1 + n;
     }
     Ok(out)
+}
+
+/// The unpickler's own tests: Python's pickles of every protocol, hostile memo references and
+/// nesting, and fuzzing. Whole-checkpoint tests are in tests/weights_torch.rs.
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use std::path::{Path, PathBuf};
+    use std::time::{Duration, Instant};
+
+    use proptest::prelude::*;
+    use serde_json::{json, Value};
+
+    fn fixture_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights/torch_io")
+    }
+
+    fn read(path: &Path) -> Vec<u8> {
+        std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    }
+
+    fn unpickle(data: &[u8], source: &str) -> Result<Pickle> {
+        unpickle_in(data, source, "pickle")
+    }
+
+    /// A pickle assembler for hand-made (and hostile) pickles.
+    struct P(Vec<u8>);
+
+    impl P {
+        fn new() -> P {
+            P(vec![0x80, 2])
+        }
+        fn op(mut self, b: u8) -> P {
+            self.0.push(b);
+            self
+        }
+        fn mark(self) -> P {
+            self.op(b'(')
+        }
+        fn s(self, s: &str) -> P {
+            let mut p = self.op(b'X');
+            p.0.extend((s.len() as u32).to_le_bytes());
+            p.0.extend_from_slice(s.as_bytes());
+            p
+        }
+        fn put(self, i: u8) -> P {
+            self.op(b'q').op(i)
+        }
+        fn get(self, i: u8) -> P {
+            self.op(b'h').op(i)
+        }
+        fn stop(self) -> Vec<u8> {
+            self.op(b'.').0
+        }
+    }
+
+    fn canon(p: &Pickle, id: ObjId, depth: usize) -> Value {
+        assert!(depth < 64, "unexpectedly deep");
+        let all = |v: &[ObjId]| Value::Array(v.iter().map(|&i| canon(p, i, depth + 1)).collect());
+        match p.get(id) {
+            Object::None => json!({"none": true}),
+            Object::Bool(b) => json!({"bool": b}),
+            Object::Int(v) => json!({"int": v.to_string()}),
+            Object::BigInt => json!({"bigint": true}),
+            Object::Float(f) => json!({"float": format!("{:016x}", f.to_bits())}),
+            Object::Str(s) => json!({"str": s}),
+            Object::Bytes(b) => {
+                json!({"bytes": b.iter().map(|x| format!("{x:02x}")).collect::<String>()})
+            }
+            Object::List(v) => json!({"list": all(v)}),
+            Object::Tuple(v) => json!({"tuple": all(v)}),
+            Object::Set(v) => json!({"set": all(v)}),
+            Object::FrozenSet(v) => json!({"frozenset": all(v)}),
+            Object::Dict(v) => {
+                json!({"dict": v.iter().map(|&(k, x)| json!([canon(p, k, depth + 1), canon(p, x, depth + 1)])).collect::<Vec<_>>()})
+            }
+            Object::Opaque { class: Some(c) } => match global_name(&p.objects, *c) {
+                Some((m, n)) => json!({"opaque": format!("{m}.{n}")}),
+                None => json!({"opaque": "?"}),
+            },
+            other => json!({"other": other.kind()}),
+        }
+    }
+
+    #[test]
+    fn unpickler_matches_python_for_protocols_0_to_5() {
+        let exp: Value = serde_json::from_slice(&read(&fixture_dir().join("values.json"))).unwrap();
+        let exp = exp.as_object().unwrap();
+        assert_eq!(exp.len(), 6);
+        for (file, want) in exp {
+            let data = read(&fixture_dir().join(file));
+            let p = unpickle(&data, file).unwrap_or_else(|e| panic!("{e}"));
+            let got = canon(&p, p.root(), 0);
+            if &got != want {
+                let (g, w) = (got.as_object().unwrap(), want.as_object().unwrap());
+                let gd = g["dict"].as_array().unwrap();
+                let wd = w["dict"].as_array().unwrap();
+                for (a, b) in gd.iter().zip(wd) {
+                    assert_eq!(a, b, "{file}");
+                }
+                panic!("{file}: differs");
+            }
+            // Linear memory: never more objects than twice the input (plus a constant).
+            assert!(p.objects.len() <= 2 * data.len() + 64);
+        }
+    }
+
+    /// The unpickler half of tests/weights_torch.rs `deeply_nested_pickles`.
+    #[test]
+    fn self_referencing_list() {
+        let p = unpickle(b"\x80\x02]q\x00h\x00a.", "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::List(vec![p.root()]));
+    }
+
+    /// The unpickler half of tests/weights_torch.rs `memo_reference_bombs`. The billion laughs
+    /// are timed in both halves, 1 s each, where one test gave both 2 s together.
+    #[test]
+    fn memo_reference_bombs() {
+        // Billion laughs: level k is a list holding level k-1 ten times, 9 levels deep (10^9
+        // leaves if expanded). Memo references cost one index each, so this parses in
+        // microseconds with an arena the size of the input.
+        let mut p = P::new().op(b']').put(0).mark();
+        for _ in 0..10 {
+            p = p.s("lol");
+        }
+        p = p.op(b'e');
+        for level in 1..10u8 {
+            p = p.op(b']').put(level).mark();
+            for _ in 0..10 {
+                p = p.get(level - 1);
+            }
+            p = p.op(b'e');
+        }
+        let bomb = p.op(b'0').op(b'}').s("laughs").get(9).op(b's').stop();
+        let start = Instant::now();
+        let parsed = unpickle(&bomb, "t").unwrap();
+        assert!(parsed.objects.len() < bomb.len(), "{} objects for {} bytes", parsed.objects.len(), bomb.len());
+        assert!(start.elapsed() < Duration::from_secs(1));
+
+        // A multi-megabyte global name referenced by a million REDUCEs copies nothing.
+        let long = "x".repeat(1 << 20);
+        let mut p = P::new().op(b'}').s("m").put(0).s(&long).put(1).op(0x93).put(2).op(b']').put(3).mark();
+        for _ in 0..200_000 {
+            p = p.get(2).op(b')').op(b'R');
+        }
+        let pkl = p.op(b'e').op(b'0').stop();
+        let start = Instant::now();
+        unpickle(&pkl, "t").unwrap();
+        assert!(start.elapsed() < Duration::from_secs(2));
+    }
+
+    /// data.pkl of the Lightning-like checkpoint (dicts, OmegaConf objects, optimizer state). torch
+    /// writes it first, followed by a data descriptor.
+    fn valid_pickle() -> Vec<u8> {
+        let bytes = read(&fixture_dir().join("lightning_like.ckpt"));
+        let name_len = u16::from_le_bytes([bytes[26], bytes[27]]) as usize;
+        let extra_len = u16::from_le_bytes([bytes[28], bytes[29]]) as usize;
+        let start = 30 + name_len + extra_len;
+        let end = start + bytes[start..].windows(4).position(|w| w == b"PK\x07\x08").unwrap();
+        let pkl = bytes[start..end].to_vec();
+        assert_eq!(pkl.last(), Some(&b'.'));
+        pkl
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+        #[test]
+        fn arbitrary_bytes_never_panic(data in proptest::collection::vec(any::<u8>(), 0..2048)) {
+            let _ = unpickle(&data, "fuzz");
+        }
+
+        #[test]
+        fn mutated_pickles_never_panic(
+            edits in proptest::collection::vec((any::<proptest::sample::Index>(), any::<u8>()), 1..8),
+        ) {
+            let mut pkl = valid_pickle();
+            for (i, v) in &edits {
+                let at = i.index(pkl.len());
+                pkl[at] = *v;
+            }
+            let _ = unpickle(&pkl, "fuzz");
+        }
+    }
 }

@@ -14,7 +14,10 @@ use crate::nn::config::{MatcherConfig, CONFIG_METADATA_KEY};
 /// A state dict and, for converted safetensors files, the config stored with it.
 #[derive(Debug, Clone)]
 pub struct LoadedWeights {
+    /// The tensors by OpenGlue's key names (`superglue.` prefix removed), widened to f64.
     pub state_dict: StateDict,
+    /// The config stored in a converted safetensors file's metadata; `None` for torch checkpoints
+    /// and safetensors files without one.
     pub config: Option<MatcherConfig>,
 }
 
@@ -32,7 +35,11 @@ pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
         let c = read_safetensors(bytes, source)?;
         let config = match c.metadata.get(CONFIG_METADATA_KEY) {
             Some(json) => Some(serde_json::from_str::<MatcherConfig>(json).map_err(|e| {
-                Error::format(source, format!("metadata '{CONFIG_METADATA_KEY}' is not a valid config: {e}"))
+                Error::format_with_source(
+                    source,
+                    format!("metadata '{CONFIG_METADATA_KEY}' is not a valid config: {e}"),
+                    e,
+                )
             })?),
             None => None,
         };
@@ -81,4 +88,23 @@ pub fn save_safetensors(sd: &StateDict, config: &MatcherConfig) -> Result<Vec<u8
     meta.insert(CONFIG_METADATA_KEY.to_string(), serde_json::to_string(config).expect("config serialises"));
     meta.insert("format".to_string(), "openglue-rs matcher weights".to_string());
     write_safetensors(tensors, Some(meta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error as _;
+
+    #[test]
+    fn an_invalid_stored_config_keeps_the_json_error_as_source() {
+        let tensor = OwnedTensor::f32(vec![1], [1.0]);
+        let meta = HashMap::from([(CONFIG_METADATA_KEY.to_string(), "{\"descriptor_dim\": ".to_string())]);
+        let bytes = write_safetensors(vec![("dustbin_score".into(), tensor)], Some(meta)).unwrap();
+        let e = load_weights(&bytes, "bad.safetensors").unwrap_err();
+        let text = e.to_string();
+        assert!(text.starts_with("bad.safetensors: metadata 'openglue_config' is not a valid config: "), "{text}");
+        let json = e.source().and_then(|s| s.downcast_ref::<serde_json::Error>()).expect("a serde_json::Error source");
+        assert!(json.is_eof(), "{json}");
+        assert!(text.ends_with(&json.to_string()), "{text}");
+    }
 }
