@@ -25,7 +25,7 @@
 //! # Layers
 //!
 //! Each module uses only the modules above it in this list:
-//! - [`core`](crate::core): the error type, the [`Real`] scalar trait, tensors and state dicts, the
+//! - [`core`]: the error type, the [`Real`] scalar trait, tensors and state dicts, the
 //!   [`GrayImage`], the seeded RNG;
 //! - [`io`]: safetensors, the PyTorch checkpoint reader (zip + a pickle reader that executes
 //!   nothing), image decoding;

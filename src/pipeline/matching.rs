@@ -136,7 +136,7 @@ pub struct PairResult {
     pub keypoints0: Vec<[f32; 2]>,
     /// Keypoints of image 1 in original-image pixels.
     pub keypoints1: Vec<[f32; 2]>,
-    /// `K × 2` index pairs `[i, j]`: keypoints0[i] ↔ keypoints1[j], in increasing i.
+    /// `K × 2` index pairs `[i, j]`: `keypoints0[i]` ↔ `keypoints1[j]`, in increasing `i`.
     pub matches: Vec<[usize; 2]>,
     /// Matcher confidence per match, `exp(log_assignment)`.
     pub confidence: Vec<f64>,

@@ -36,8 +36,8 @@
 //! survive) and the window lies inside the image. The survivors are ordered by decreasing response
 //! and cut to `max_keypoints`.
 
-use crate::core::parallel::for_each_unit;
 use crate::core::image::GrayImage;
+use crate::core::parallel::for_each_unit;
 use crate::features::sift::kornia::pyramid::Octave;
 use crate::features::sift::pyramid::{block_extremes, screen_row};
 

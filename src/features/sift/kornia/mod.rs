@@ -52,9 +52,9 @@ pub mod patches;
 pub mod pyramid;
 pub mod sort;
 
+use crate::core::image::GrayImage;
 use crate::core::parallel::{for_each_unit, SharedMut};
 use detect::{candidate_laf, octave_candidates, rank, Detection};
-use crate::core::image::GrayImage;
 use pyramid::ScaleSpace;
 
 /// kornia's detection (`ScaleSpaceDetector.detect`, before orientation): up to `num_features`

@@ -43,11 +43,11 @@
 //! Blurs run in fixed row bands (64 rows), one work unit each, so results do not depend on the
 //! thread count.
 
+use crate::core::image::GrayImage;
 use crate::core::parallel::{for_each_unit, SharedMut};
 #[cfg(target_arch = "x86_64")]
 use crate::core::simd::{self, Level};
 pub use crate::features::sift::pyramid::reflect101;
-use crate::core::image::GrayImage;
 
 /// Levels per octave over which the blur doubles (`n_levels`).
 pub const N_LEVELS: usize = 3;

@@ -1,8 +1,8 @@
 //! Step 7 of OpenCV's SIFT (see the [parent module](super)): the 4×4×8 descriptor of a keypoint.
 
 use super::{fast_atan2_deg, round_f32, CvKeypoint, Pyramid, SampleScratch, LANES, LANE_INDEX};
-use crate::core::parallel::for_each_unit;
 use crate::core::image::GrayImage;
+use crate::core::parallel::for_each_unit;
 
 const DESCR_WIDTH: usize = 4;
 const DESCR_HIST_BINS: usize = 8;

@@ -6,8 +6,8 @@ use std::sync::Mutex;
 
 use super::orient::orientations;
 use super::{round_f32, CvKeypoint, Pyramid, SampleScratch, N_LAYERS, SIGMA};
-use crate::core::parallel::for_each_unit;
 use crate::core::image::GrayImage;
+use crate::core::parallel::for_each_unit;
 use crate::features::sift::pyramid::{block_extremes, screen_row};
 
 const IMG_BORDER: usize = 5;
