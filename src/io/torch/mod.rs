@@ -39,6 +39,7 @@ use std::collections::HashMap;
 
 use crate::core::error::{Error, Result};
 use crate::core::tensor::{StateDict, Tensor};
+use crate::io::safetensors::f16_to_f64;
 
 use pickle::{DType, ObjId, Object, Pickle, TensorMeta};
 
@@ -353,19 +354,6 @@ fn gather(data: &[u8], dtype: DType, big: bool, offset: u64, size: &[u64], strid
         DType::U16 => run::<2>(data, big, offset, size, stride, numel, |b| u16::from_le_bytes(b) as f64),
         DType::U8 => run::<1>(data, big, offset, size, stride, numel, |b| b[0] as f64),
         DType::Bool => run::<1>(data, big, offset, size, stride, numel, |b| (b[0] != 0) as u8 as f64),
-    }
-}
-
-/// IEEE binary16 to f64 (exact).
-fn f16_to_f64(h: u16) -> f64 {
-    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
-    let exp = ((h >> 10) & 0x1f) as i32;
-    let man = (h & 0x3ff) as f64;
-    match exp {
-        0 => sign * man * pow2(-24),
-        31 if man == 0.0 => sign * f64::INFINITY,
-        31 => f64::NAN,
-        e => sign * (1.0 + man / 1024.0) * pow2(e - 15),
     }
 }
 
