@@ -51,6 +51,10 @@
 #[cfg(target_arch = "x86_64")]
 use crate::core::simd::{self, Level};
 
+/// Points per work unit of the point-wise layers and of the fused 1×1 convolution: fixed, so that
+/// results do not depend on the thread count.
+pub(crate) const POINT_CHUNK: usize = 256;
+
 /// Keys per block of the value product: `JB × QW` scores plus `JB × dh` values stay in L1.
 pub(crate) const JB: usize = 128;
 
@@ -424,7 +428,7 @@ mod x86 {
         }
         let wp = &packed[..];
         let yp = SharedMut(y.as_mut_ptr());
-        let chunk = crate::nn::layers::POINT_CHUNK;
+        let chunk = crate::nn::kernels::POINT_CHUNK;
         for_each_unit(n.div_ceil(chunk), |u| {
             let (i0, i1) = (u * chunk, n.min((u + 1) * chunk));
             // SAFETY: the caller saw simd::level() ≥ Avx2Fma (AVX2 and FMA); the unit writes only columns

@@ -11,8 +11,7 @@ use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::real::Real;
 use crate::core::tensor::StateDict;
 
-/// Points per work unit of the point-wise layers: fixed, so that results do not depend on threads.
-pub(crate) const POINT_CHUNK: usize = 256;
+pub(crate) use crate::nn::kernels::POINT_CHUNK;
 
 /// Converts a state-dict tensor to a `(rows, cols)` matrix of `T`.
 pub(crate) fn matrix_from<T: Real>(sd: &StateDict, key: &str, shape: &[usize]) -> Result<Array2<T>> {

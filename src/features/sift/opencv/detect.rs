@@ -5,7 +5,7 @@
 use std::sync::Mutex;
 
 use super::orient::orientations;
-use super::{round_f32, CvKeypoint, Pyramid, SampleScratch, N_LAYERS, SIGMA};
+use super::{round_f32, Candidate, CvKeypoint, Pyramid, SampleScratch, N_LAYERS, SIGMA};
 use crate::core::image::GrayImage;
 use crate::core::parallel::for_each_unit;
 use crate::features::sift::pyramid::{block_extremes, screen_row};
@@ -129,16 +129,6 @@ fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> [f32; 3] {
         d * (a[0][0] * (a[1][1] * b[2] - b[1] * a[2][1]) - a[0][1] * (a[1][0] * b[2] - b[1] * a[2][0])
             + b[0] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])),
     ]
-}
-
-/// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
-/// and where its orientation histogram is taken.
-#[derive(Debug, Clone, Copy)]
-pub struct Candidate {
-    /// The keypoint, `angle = 0` (octave coordinates ×2^o, before the halving of step 6).
-    pub kp: CvKeypoint,
-    /// Integer position (layer, row, column) in its octave after refinement.
-    pub(super) at: (usize, usize, usize),
 }
 
 /// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response

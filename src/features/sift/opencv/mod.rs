@@ -49,13 +49,23 @@ pub mod detect;
 pub mod orient;
 
 pub use describe::{describe, describe_all, DESCRIPTOR_DIM};
-pub use detect::{detect, detect_candidates, detect_nms, Candidate};
+pub use detect::{detect, detect_candidates, detect_nms};
 pub use orient::orientations;
 
 use super::pyramid::{
     cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool,
 };
 use crate::core::image::GrayImage;
+
+/// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
+/// and where its orientation histogram is taken.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    /// The keypoint, `angle = 0` (octave coordinates ×2^o, before the halving of step 6).
+    pub kp: CvKeypoint,
+    /// Integer position (layer, row, column) in its octave after refinement.
+    pub(crate) at: (usize, usize, usize),
+}
 
 const N_LAYERS: usize = 3;
 const SIGMA: f32 = 1.6;

@@ -1,8 +1,7 @@
 //! Step 5 of OpenCV's SIFT (see the [parent module](super)): the orientation histogram of a
 //! refined extremum and the orientations of its peaks.
 
-use super::detect::Candidate;
-use super::{fast_atan2_deg, round_f32, Pyramid, SampleScratch, LANES, LANE_INDEX};
+use super::{fast_atan2_deg, round_f32, Candidate, Pyramid, SampleScratch, LANES, LANE_INDEX};
 use crate::core::image::GrayImage;
 
 const ORI_HIST_BINS: usize = 36;
