@@ -125,6 +125,38 @@ fn favor_heads_are_inferred_from_the_projection_matrix() {
     assert_eq!(m, expected_matches(&case));
 }
 
+#[test]
+fn attention_accepts_openglue_and_kebab_spellings() {
+    // OpenGlue's configs say favor_relu / favor_softmax; the CLI's own names are kebab-case.
+    let dir = tmpdir("spellings");
+    for (case, names) in [
+        ("favor_relu_h4_perhead_scale_rotation", ["favor_relu", "favor-relu"]),
+        ("favor_softmax_h2_perhead_scale", ["favor_softmax", "favor-softmax"]),
+    ] {
+        let case = fixtures().join("matcher").join(case);
+        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(case.join("case.json")).unwrap()).unwrap();
+        let mut flags = vec!["--heads".to_string(), json["heads"].to_string()];
+        if json["use_offset"] == true {
+            flags.push("--use-offset".into());
+        }
+        if json["log_response"] == true {
+            flags.push("--log-response".into());
+        }
+        for name in names {
+            let out = dir.join(format!("{name}.json"));
+            let mut args: Vec<&str> = flags.iter().map(String::as_str).collect();
+            args.extend(["--attention", name]);
+            let o = match_case(&case, &case.join("model.safetensors"), &args, &out);
+            assert!(o.status.success(), "--attention {name}: {}", String::from_utf8_lossy(&o.stderr));
+            let (m, j) = json_matches(&out);
+            assert_eq!(j["config"]["attention"], names[0], "--attention {name}");
+            assert_eq!(m, expected_matches(&case), "--attention {name}");
+        }
+    }
+    let o = bin().args(["match-features", "--attention", "favor-rel"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "an unknown spelling is a usage error");
+}
+
 fn refs(v: &[std::ffi::OsString]) -> Vec<&std::ffi::OsStr> {
     v.iter().map(|s| s.as_os_str()).collect()
 }
