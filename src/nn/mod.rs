@@ -4,7 +4,7 @@
 pub mod attention;
 pub mod config;
 pub mod gnn;
-pub mod kernels;
+pub(crate) mod kernels;
 pub mod layers;
 pub mod matcher;
 pub mod matches;
