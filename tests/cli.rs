@@ -228,7 +228,7 @@ fn bad_inputs_are_clear_errors() {
 
     // Heads that do not divide D.
     let a = mf(&w, &f0, &f1, &["--heads", "3"]);
-    expect_failure(&refs(&a), &["3 heads"]);
+    expect_failure(&refs(&a), &["3 attention heads"]);
 
     // An output that names an input is refused and the input is left intact.
     let copy = dir.join("features0.safetensors");

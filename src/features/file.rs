@@ -18,6 +18,11 @@ use crate::core::tensor::Tensor;
 use crate::features::laf::Laf;
 use crate::io::safetensors::{read_safetensors, write_safetensors, OwnedTensor};
 
+/// The largest response or descriptor value accepted. OpenCV's SIFT descriptors are at most 512
+/// before normalisation, learned ones are unit vectors and responses are below 1; values far
+/// beyond these overflow the matcher's f32 dot products into NaN.
+pub const MAX_FEATURE_VALUE: f32 = 1e4;
+
 /// One image's local features (see the module docs for the file layout).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Features {
@@ -52,7 +57,10 @@ impl Features {
     }
 
     /// Checks that all per-keypoint arrays agree in length, values are finite and the image size
-    /// is usable (OpenGlue divides by `W − 1` and `H − 1`).
+    /// is usable (OpenGlue divides by `W − 1` and `H − 1`); keypoints and LAF centres lie within
+    /// the image extended by its own size on every side (`x ∈ [−W, 2W]`, `y ∈ [−H, 2H]`), LAF shape
+    /// entries within 4 × the longer side, responses and descriptor values within
+    /// ±[`MAX_FEATURE_VALUE`].
     pub fn validate(&self, source: &str) -> Result<()> {
         let n = self.keypoints.len();
         let what = |m: String| Error::invalid(format!("features '{source}'"), m);
@@ -83,6 +91,33 @@ impl Features {
         first_bad("lafs", &mut self.lafs.iter().flatten().flatten().copied())?;
         first_bad("responses", &mut self.responses.iter().copied())?;
         first_bad("descriptors", &mut self.descriptors.iter().copied())?;
+        let (w, h) = (self.image_size[0] as f32, self.image_size[1] as f32);
+        let inside = |x: f32, y: f32| (-w..=2.0 * w).contains(&x) && (-h..=2.0 * h).contains(&y);
+        let extent = 4.0 * w.max(h);
+        for (i, (&[x, y], laf)) in self.keypoints.iter().zip(&self.lafs).enumerate() {
+            if !inside(x, y) || !inside(laf[0][2], laf[1][2]) {
+                return Err(what(format!(
+                    "keypoint {i} is at ({x}, {y}) with LAF centre ({}, {}), far outside the {}×{} image; expected \
+                     x in [−W, 2W] and y in [−H, 2H]",
+                    laf[0][2], laf[1][2], self.image_size[0], self.image_size[1]
+                )));
+            }
+            if let Some(a) = [laf[0][0], laf[0][1], laf[1][0], laf[1][1]].into_iter().find(|a| a.abs() > extent) {
+                return Err(what(format!(
+                    "LAF {i} has the shape entry {a}, larger than 4 × the image's longer side ({extent})"
+                )));
+            }
+        }
+        for (name, values, per) in
+            [("responses", &self.responses, 1), ("descriptors", &self.descriptors, self.descriptor_dim.max(1))]
+        {
+            if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| v.abs() > MAX_FEATURE_VALUE) {
+                return Err(what(format!(
+                    "{name} value #{i} (keypoint {}) is {v}; expected a magnitude of at most {MAX_FEATURE_VALUE:e}",
+                    i / per
+                )));
+            }
+        }
         Ok(())
     }
 

@@ -82,11 +82,62 @@ pub struct ConfigHints {
 /// Key under which converted safetensors files store the config (JSON) in their metadata.
 pub const CONFIG_METADATA_KEY: &str = "openglue_config";
 
+/// The most Sinkhorn iterations a config may ask for. OpenGlue trains with 20 and SuperGlue with
+/// 100; each iteration is two log-sum-exp passes over the `(M+1)×(N+1)` couplings, so a stored
+/// `1e9` would run for days. Beyond a few hundred iterations the f32 assignment no longer changes.
+pub const MAX_SINKHORN_ITERS: usize = 1000;
+
+/// The range of the Sinkhorn regularisation. Scores and the dustbin score are divided by it, so `0`
+/// gives infinities and a tiny value overflows f32; OpenGlue uses 1.
+pub const SINKHORN_REG_RANGE: (f64, f64) = (1e-3, 1e3);
+
+/// The largest `|dustbin_score|` accepted from weights. A trained model's is of the order of 1; at
+/// 1e6 an f32 score's spacing is already 0.06, which erases the assignment's probabilities, and
+/// larger values turn the Sinkhorn iterations into differences of huge numbers.
+pub const MAX_DUSTBIN_SCORE: f64 = 1e6;
+
+/// The checks of [`MatcherConfig::check_numbers`] for one value, naming where it came from.
+fn check_number_fields(
+    what: &str,
+    sinkhorn_iters: Option<usize>,
+    sinkhorn_reg: Option<f64>,
+    match_threshold: Option<f64>,
+) -> Result<()> {
+    if let Some(i) = sinkhorn_iters {
+        if !(1..=MAX_SINKHORN_ITERS).contains(&i) {
+            return Err(Error::Config(format!(
+                "{what}: sinkhorn_iters = {i}, expected 1 to {MAX_SINKHORN_ITERS} (0 leaves the assignment unnormalised)"
+            )));
+        }
+    }
+    if let Some(r) = sinkhorn_reg {
+        let (lo, hi) = SINKHORN_REG_RANGE;
+        if !(lo..=hi).contains(&r) {
+            return Err(Error::Config(format!("{what}: sinkhorn_reg = {r}, expected a number from {lo} to {hi}")));
+        }
+    }
+    if let Some(t) = match_threshold {
+        if !(0.0..=1.0).contains(&t) {
+            return Err(Error::Config(format!("{what}: match_threshold = {t}, expected a confidence from 0 to 1")));
+        }
+    }
+    Ok(())
+}
+
 impl MatcherConfig {
     /// The config of the state dict `sd` (see the module docs). `stored` is a config found in the
     /// file's metadata; `hints` override it. Every inconsistency is an error naming the key.
     pub fn infer(sd: &StateDict, stored: Option<&MatcherConfig>, hints: &ConfigHints) -> Result<MatcherConfig> {
         let src = sd.source.clone();
+        check_number_fields("requested settings", hints.sinkhorn_iters, None, hints.match_threshold)?;
+        if let Some(s) = stored {
+            check_number_fields(
+                &format!("{src}: stored config"),
+                Some(s.sinkhorn_iters),
+                Some(s.sinkhorn_reg),
+                Some(s.match_threshold),
+            )?;
+        }
         let shape_err = |key: &str, expected: String, found: &[usize]| Error::Shape {
             source: src.clone(),
             key: key.into(),
@@ -195,7 +246,12 @@ impl MatcherConfig {
             (None, None) => 4,
         };
         if num_heads == 0 || d % num_heads != 0 {
-            return Err(Error::Config(format!("{num_heads} heads do not divide the descriptor width {d}")));
+            let origin = if hints.num_heads.is_some() { "requested" } else { "in the stored config" };
+            return Err(Error::Config(format!(
+                "{}: {num_heads} attention heads ({origin}) do not divide the descriptor width D = {d} \
+                 (linear_proj.weight); the heads must be a divisor of D",
+                sd.source
+            )));
         }
         let pick = |h: Option<bool>, s: Option<bool>| h.or(s).unwrap_or(false);
         let cfg = MatcherConfig {
@@ -213,19 +269,46 @@ impl MatcherConfig {
             match_threshold: hints.match_threshold.or(stored.map(|c| c.match_threshold)).unwrap_or(0.2),
         };
         if let Some(s) = stored {
+            let contradiction = |what: &str, stored: String, tensors: String| {
+                Error::format(
+                    sd.source.clone(),
+                    format!("the stored config says {what} = {stored} but the tensors imply {tensors}"),
+                )
+            };
             for (what, a, b) in
                 [("descriptor_dim", s.descriptor_dim, cfg.descriptor_dim), ("num_stages", s.num_stages, cfg.num_stages)]
             {
                 if a != b {
-                    return Err(Error::format(
-                        sd.source.clone(),
-                        format!("stored config says {what} = {a} but the tensors imply {b}"),
-                    ));
+                    return Err(contradiction(what, a.to_string(), b.to_string()));
                 }
+            }
+            if s.side_info != cfg.side_info {
+                return Err(contradiction("side_info", s.side_info.name().into(), cfg.side_info.name().into()));
+            }
+            if s.residual != cfg.residual {
+                let implied = if cfg.residual { "true (mix_coefs present)" } else { "false (no mix_coefs)" };
+                return Err(contradiction("residual", s.residual.to_string(), implied.into()));
+            }
+            if s.encoder_hidden != cfg.encoder_hidden {
+                return Err(contradiction(
+                    "encoder_hidden",
+                    format!("{:?}", s.encoder_hidden),
+                    format!("{:?} (positional_encoding.encoder.*.weight)", cfg.encoder_hidden),
+                ));
+            }
+            if favor_heads.is_some() && s.num_heads != cfg.num_heads && hints.num_heads.is_none() {
+                return Err(contradiction("num_heads", s.num_heads.to_string(), cfg.num_heads.to_string()));
             }
         }
         cfg.check_keys(sd)?;
         Ok(cfg)
+    }
+
+    /// Checks the numeric settings: Sinkhorn iterations in `1..=`[`MAX_SINKHORN_ITERS`], the
+    /// regularisation in [`SINKHORN_REG_RANGE`], the match threshold a confidence in `[0, 1]`
+    /// (NaN fails every one of these tests). `what` names the config in the error.
+    pub fn check_numbers(&self, what: &str) -> Result<()> {
+        check_number_fields(what, Some(self.sinkhorn_iters), Some(self.sinkhorn_reg), Some(self.match_threshold))
     }
 
     /// Every state-dict key this config reads (BatchNorm's `num_batches_tracked` excluded).

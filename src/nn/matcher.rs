@@ -23,7 +23,7 @@ use crate::core::real::Real;
 use crate::core::tensor::StateDict;
 use crate::features::laf::push_side_info;
 use crate::features::Features;
-use crate::nn::config::{ConfigHints, MatcherConfig};
+use crate::nn::config::{ConfigHints, MatcherConfig, MAX_DUSTBIN_SCORE};
 use crate::nn::gnn::AttentionalGnn;
 use crate::nn::layers::{Conv1x1, FeedForward, POINT_CHUNK};
 use crate::nn::matches::{extract_matches, Matches};
@@ -60,6 +60,8 @@ impl<T: Real> OpenGlue<T> {
     /// Builds the matcher from a state dict with OpenGlue's key names (no `superglue.` prefix).
     pub fn from_state_dict(sd: &StateDict, config: MatcherConfig) -> Result<Self> {
         config.check_keys(sd)?;
+        config.check_numbers(&format!("{}: config", sd.source))?;
+        check_weight_values(sd)?;
         let d = config.descriptor_dim;
         let mut widths = vec![config.side_info.encoder_input_dim()];
         widths.extend(&config.encoder_hidden);
@@ -82,6 +84,16 @@ impl<T: Real> OpenGlue<T> {
                 expected: "() (a scalar)".into(),
                 found: dustbin.shape.clone(),
             });
+        }
+        if dustbin.data[0].abs() > MAX_DUSTBIN_SCORE {
+            return Err(Error::format(
+                sd.source.clone(),
+                format!(
+                    "tensor 'dustbin_score' is {}; expected a magnitude of at most {MAX_DUSTBIN_SCORE:e} \
+                     (a trained model's is of the order of 1)",
+                    dustbin.data[0]
+                ),
+            ));
         }
         let dustbin_score = T::of(dustbin.data[0]);
         Ok(OpenGlue { config, positional_encoder, gnn, linear_proj, mix_alpha, dustbin_score })
@@ -129,7 +141,16 @@ impl<T: Real> OpenGlue<T> {
         let g0 = self.project(&g0, &local0);
         let g1 = self.project(&g1, &local1);
         let scores = scaled_dot_products(&g0, &g1, T::of((d as f64).powf(-0.5)));
-        Ok(log_optimal_transport(scores.view(), self.dustbin_score, iters, reg))
+        // An overflow anywhere in the network ends up here as an Inf or NaN score; checking the
+        // scores as well as the result means no clamping inside Sinkhorn can hide one.
+        if scores.iter().any(|v| !v.is_finite()) {
+            return Err(overflow_error::<T>(f0, f1));
+        }
+        let log_assignment = log_optimal_transport(scores.view(), self.dustbin_score, iters, reg);
+        if log_assignment.iter().any(|v| !v.is_finite()) {
+            return Err(overflow_error::<T>(f0, f1));
+        }
+        Ok(log_assignment)
     }
 
     /// Descriptors `(N, D)` as the `(D, N)` matrix the network works on.
@@ -180,6 +201,51 @@ impl<T: Real> OpenGlue<T> {
         }
         out
     }
+}
+
+/// The error for a forward pass that left the range of `T`: finite inputs so large that a product
+/// or a sum of them overflowed. It names the largest input magnitudes, which is where to look.
+fn overflow_error<T: Real>(f0: &Features, f1: &Features) -> Error {
+    let largest = |values: &mut dyn Iterator<Item = f32>, per: usize| {
+        let (i, v) = values.map(f32::abs).enumerate().fold((0, 0f32), |b, (i, v)| if v > b.1 { (i, v) } else { b });
+        format!("{v:.3e} (keypoint {})", i / per)
+    };
+    let report = |f: &Features| {
+        format!(
+            "keypoint coordinates up to {}, responses up to {}, descriptor values up to {}, LAF entries up to {}",
+            largest(&mut f.keypoints.iter().flatten().copied(), 2),
+            largest(&mut f.responses.iter().copied(), 1),
+            largest(&mut f.descriptors.iter().copied(), f.descriptor_dim.max(1)),
+            largest(&mut f.lafs.iter().flatten().flatten().copied(), 6),
+        )
+    };
+    Error::invalid(
+        "features",
+        format!(
+            "the matcher's {} arithmetic overflowed (non-finite scores): the inputs or the weights are too \
+             large for it. Image 0 has {}; image 1 has {}. f64 arithmetic holds larger values",
+            T::NAME,
+            report(f0),
+            report(f1)
+        ),
+    )
+}
+
+/// Every weight is finite: one Inf or NaN weight turns the whole log assignment into NaN. (The
+/// BatchNorm layers check their variances themselves.)
+fn check_weight_values(sd: &StateDict) -> Result<()> {
+    for (key, t) in &sd.tensors {
+        if key.ends_with(".num_batches_tracked") {
+            continue;
+        }
+        if let Some((i, v)) = t.data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::format(
+                sd.source.clone(),
+                format!("tensor '{key}' holds {v} at flat index {i}; weights must be finite numbers"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// `scale · g0ᵀ g1` for `g0 (D, M)`, `g1 (D, N)`: `(M, N)`, in column blocks.

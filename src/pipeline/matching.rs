@@ -44,11 +44,42 @@ pub fn parse_geometry(name: &str) -> Result<Option<ModelKind>> {
 /// `fx,fy,cx,cy` → `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`; `what` names the value in errors.
 pub fn parse_intrinsics(s: &str, what: &str) -> Result<Mat3> {
     let v: Vec<&str> = s.split(',').map(str::trim).collect();
-    let nums: Option<Vec<f64>> = v.iter().map(|x| x.parse::<f64>().ok().filter(|f| f.is_finite())).collect();
+    let nums: Option<Vec<f64>> = v.iter().map(|x| x.parse::<f64>().ok()).collect();
+    let shown =
+        if s.chars().count() > 80 { format!("{}…", s.chars().take(80).collect::<String>()) } else { s.into() };
     match nums {
-        Some(n) if n.len() == 4 && n[0] > 0.0 && n[1] > 0.0 => Ok(magsac::intrinsics(n[0], n[1], n[2], n[3])),
-        _ => Err(Error::invalid(what, format!("'{s}', expected fx,fy,cx,cy (four finite numbers, fx, fy > 0)"))),
+        Some(n) if n.len() == 4 => {
+            check_intrinsics(n[0], n[1], n[2], n[3])
+                .map_err(|why| Error::invalid(what, format!("{shown:?}: {why}")))?;
+            Ok(magsac::intrinsics(n[0], n[1], n[2], n[3]))
+        }
+        _ => Err(Error::invalid(what, format!("{shown:?}, expected fx,fy,cx,cy (four comma-separated numbers)"))),
     }
+}
+
+/// The largest focal length or principal-point coordinate accepted, in pixels. Real cameras stay
+/// far below it (a 100 MP sensor behind a 1000 mm lens is about 2·10⁵ px); beyond it the
+/// normalised coordinates of the essential-matrix solver lose all precision.
+pub const MAX_INTRINSICS_PX: f64 = 1e8;
+
+/// Checks pinhole intrinsics `fx, fy, cx, cy` (pixels): finite, focal lengths positive and at least
+/// `1e-6` (normalised coordinates have 1), magnitudes at most [`MAX_INTRINSICS_PX`]. The error says
+/// which value is wrong.
+pub fn check_intrinsics(fx: f64, fy: f64, cx: f64, cy: f64) -> std::result::Result<(), String> {
+    for (name, v) in [("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)] {
+        if !v.is_finite() {
+            return Err(format!("{name} = {v} is not a finite number"));
+        }
+        if v.abs() > MAX_INTRINSICS_PX {
+            return Err(format!("{name} = {v:e} px is beyond ±{MAX_INTRINSICS_PX:e} px"));
+        }
+    }
+    for (name, v) in [("fx", fx), ("fy", fy)] {
+        if v < 1e-6 {
+            return Err(format!("the focal length {name} = {v} must be positive (at least 1e-6)"));
+        }
+    }
+    Ok(())
 }
 
 /// How the matches of one pair are verified.

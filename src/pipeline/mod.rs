@@ -21,6 +21,6 @@ pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures};
 #[cfg(feature = "default-model")]
 pub use matching::DEFAULT_MODEL;
 pub use matching::{
-    fnv1a64, geometry_name, parse_geometry, parse_intrinsics, GeometrySettings, Matcher, PairResult, Seconds,
-    DEFAULT_MODEL_NAME,
+    check_intrinsics, fnv1a64, geometry_name, parse_geometry, parse_intrinsics, GeometrySettings, Matcher, PairResult,
+    Seconds, DEFAULT_MODEL_NAME, MAX_INTRINSICS_PX,
 };

@@ -11,11 +11,44 @@
 //!   as SuperGlue's `match_pairs.py` does (OpenGlue's loader ignores them; its pairs have 0).
 //!   Keypoints are reported in the original (unrotated) image, so K and T_AB are used unchanged.
 //!
-//! Any other token count, a non-number, a rotation outside 0–3 or a singular K is an error naming
-//! the line.
+//! Any other token count, a non-number, a rotation outside 0–3, a K that is not a pinhole matrix
+//! `[[fx, s, cx], [0, fy, cy], [0, 0, 1]]` with positive focal lengths, or a `T_AB` that is not a
+//! rigid motion with a non-zero translation is an error naming the line.
 
 use crate::core::error::{Error, Result};
 use crate::geometry::linalg::{self, Mat3};
+use crate::pipeline::matching::{check_intrinsics, MAX_INTRINSICS_PX};
+
+/// How far `RᵀR` may be from the identity, entry by entry. Pairs files print poses with six or
+/// more significant digits, which keeps real rotations within 1e-5; 1e-3 leaves room for that and
+/// still refuses a scaled or sheared matrix, whose pose errors would mean nothing.
+const ROTATION_TOLERANCE: f64 = 1e-3;
+
+/// `T_AB = [R | t; 0 0 0 1]` must be a rigid motion with a translation: the metrics measure the
+/// angle between the estimated and the true `t`, which a zero `t` leaves undefined.
+fn check_rigid(r: &Mat3, t: &[f64; 3], bottom: &[f64]) -> std::result::Result<(), String> {
+    if bottom != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!("the last row is {bottom:?}, expected [0, 0, 0, 1] (a rigid motion)"));
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|k| r[k][i] * r[k][j]).sum();
+            let expected = if i == j { 1.0 } else { 0.0 };
+            if (dot - expected).abs() > ROTATION_TOLERANCE {
+                return Err(format!(
+                    "R = T[:3, :3] = {r:?} is not a rotation: (RᵀR)[{i}][{j}] = {dot}, expected {expected} within {ROTATION_TOLERANCE}"
+                ));
+            }
+        }
+    }
+    if linalg::det(r) < 0.0 {
+        return Err(format!("R = T[:3, :3] = {r:?} is a reflection (determinant < 0), not a rotation"));
+    }
+    if t.iter().all(|&v| v == 0.0) {
+        return Err("the translation t = T[:3, 3] is zero; the translation error is undefined for it".into());
+    }
+    Ok(())
+}
 
 /// Ground truth of a MegaDepth-format line.
 #[derive(Clone, Debug, PartialEq)]
@@ -85,6 +118,7 @@ pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
                         ))),
                     }
                 };
+                let (rot0, rot1) = (rot(2)?, rot(3)?);
                 let mut v = [0.0; 34];
                 for (j, x) in v.iter_mut().enumerate() {
                     *x = num(4 + j)?;
@@ -92,14 +126,22 @@ pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
                 let k0 = linalg::from_row_major(&v[0..9]);
                 let k1 = linalg::from_row_major(&v[9..18]);
                 for (name, k) in [("K_A", &k0), ("K_B", &k1)] {
-                    if linalg::inverse(k).is_none() || k[0][0] == 0.0 || k[1][1] == 0.0 {
-                        return Err(bad(format!("{name} {k:?} is singular (or has a zero focal length)")));
+                    if k[1][0] != 0.0 || k[2] != [0.0, 0.0, 1.0] {
+                        return Err(bad(format!(
+                            "{name} {k:?} is singular or not a pinhole intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
+                        )));
+                    }
+                    check_intrinsics(k[0][0], k[1][1], k[0][2], k[1][2])
+                        .map_err(|why| bad(format!("{name}: {why}")))?;
+                    if k[0][1].abs() > MAX_INTRINSICS_PX || linalg::inverse(k).is_none() {
+                        return Err(bad(format!("{name} {k:?} is singular or has a skew beyond ±1e8")));
                     }
                 }
                 let m = &v[18..34];
                 let r = [[m[0], m[1], m[2]], [m[4], m[5], m[6]], [m[8], m[9], m[10]]];
                 let t = [m[3], m[7], m[11]];
-                Some(GroundTruth { rot0: rot(2)?, rot1: rot(3)?, k0, k1, r, t })
+                check_rigid(&r, &t, &m[12..16]).map_err(|why| bad(format!("T_AB: {why}")))?;
+                Some(GroundTruth { rot0, rot1, k0, k1, r, t })
             }
             n => {
                 return Err(bad(format!(

@@ -40,6 +40,24 @@ pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
+/// `--match-threshold`: a confidence in `[0, 1]` (NaN and infinities refused).
+pub fn parse_confidence(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("'{s}' is not a confidence; expected a number from 0 to 1")),
+    }
+}
+
+/// `--heads`: a positive count.
+pub fn parse_heads(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(v) if v >= 1 => Ok(v),
+        _ => Err(format!(
+            "'{s}' is not a number of heads; expected a positive integer that divides the descriptor width"
+        )),
+    }
+}
+
 /// `--resize`: `None` keeps the original size (a newtype, as clap treats `Option` specially).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Resize(pub Option<(usize, usize)>);
@@ -77,8 +95,8 @@ pub struct PipelineArgs {
     /// Seed of the MAGSAC++ sampler (the same for every pair).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Confidence a mutual match must exceed [default: the model's stored config, else 0.2].
-    #[arg(long)]
+    /// Confidence a mutual match must exceed, 0 to 1 [default: the model's stored config, else 0.2].
+    #[arg(long, value_parser = parse_confidence, allow_negative_numbers = true)]
     pub match_threshold: Option<f64>,
     /// Refuse images (and resize targets) with more than P pixels.
     #[arg(long, default_value_t = DEFAULT_MAX_PIXELS)]

@@ -49,10 +49,10 @@ pub struct EstimateArgs {
     #[arg(long)]
     batch: Option<PathBuf>,
     /// Intrinsics of image 0 `fx,fy,cx,cy` (required for essential).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     k0: Option<String>,
     /// Intrinsics of image 1 `fx,fy,cx,cy` (required for essential).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     k1: Option<String>,
     /// Maximum inlier residual τ in pixels (MAGSAC++ σ_max = τ / 3.64).
     #[arg(long, default_value_t = 3.0)]

@@ -84,7 +84,7 @@ struct ModelFlags {
     #[arg(long, value_enum)]
     attention: Option<AttentionArg>,
     /// Number of attention heads [default: stored config, else 4; FAVOR weights imply it].
-    #[arg(long)]
+    #[arg(long, value_parser = args::parse_heads)]
     heads: Option<usize>,
     /// The model was trained with offset attention (message input [x − m, m]).
     #[arg(long)]
@@ -119,8 +119,8 @@ struct MatchFeaturesArgs {
     features1: PathBuf,
     #[command(flatten)]
     model: ModelFlags,
-    /// Confidence a mutual match must exceed [default: stored config, else 0.2].
-    #[arg(long)]
+    /// Confidence a mutual match must exceed, 0 to 1 [default: stored config, else 0.2].
+    #[arg(long, value_parser = args::parse_confidence, allow_negative_numbers = true)]
     match_threshold: Option<f64>,
     /// Also write the (M+1)×(N+1) log assignment as safetensors (tensor `log_assignment`, f32).
     #[arg(long)]

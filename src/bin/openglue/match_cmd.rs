@@ -33,10 +33,10 @@ pub struct MatchArgs {
     #[command(flatten)]
     pipeline: PipelineArgs,
     /// Intrinsics of image 0 `fx,fy,cx,cy` (original-image pixels).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     k0: Option<String>,
     /// Intrinsics of image 1 `fx,fy,cx,cy`.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     k1: Option<String>,
     /// Geometry to verify the matches with [default: essential with --k0 and --k1, else fundamental].
     #[arg(long, value_parser = geometry_parser())]
