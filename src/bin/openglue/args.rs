@@ -119,7 +119,11 @@ impl PipelineArgs {
     /// model that does not fit fails before any image work.
     pub fn matcher(&self) -> Result<Matcher, Error> {
         let matcher = match &self.weights {
-            Some(p) => Matcher::from_bytes(&crate::common::read(p)?, &p.display().to_string(), self.match_threshold)?,
+            Some(p) => Matcher::from_bytes(
+                &crate::common::read(p, crate::common::WEIGHTS)?,
+                &p.display().to_string(),
+                self.match_threshold,
+            )?,
             None => Matcher::default_model(self.match_threshold)?,
         };
         matcher.check_fits(self.features)?;

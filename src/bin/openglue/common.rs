@@ -1,41 +1,322 @@
-//! File helpers shared by the subcommands.
+//! File access shared by the subcommands: bounded reads of inputs, and outputs that are checked
+//! before any work and committed together after all of it succeeded.
+//!
+//! Inputs: only regular files (or symbolic links to them) are read, and only up to a size limit
+//! per kind of input, so `/dev/zero`, a FIFO or a runaway file is a clear error instead of a hang
+//! or an exhausted memory.
+//!
+//! Outputs: an output is written only to a regular file or a new path in an existing directory,
+//! never over a symbolic link, FIFO, device, socket or directory, nor over an input (the same
+//! path, a symbolic link to it or a hard link of it); two outputs of one run naming the same file
+//! are refused. Each output is first written to a new temporary file beside its target
+//! ([`Outputs::stage`]); only when every output of the run is staged are they renamed into place
+//! ([`Outputs::commit`]), so a failing run leaves every existing file as it was.
 
-use std::path::Path;
+use std::fs::{File, Metadata, OpenOptions};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use openglue::Error;
 
-pub fn read(path: &Path) -> Result<Vec<u8>, Error> {
-    std::fs::read(path)
-        .map_err(|e| Error::Io { path: path.display().to_string(), message: format!("cannot read: {e}") })
+/// What an input is, for its size limit and its error message.
+#[derive(Clone, Copy, Debug)]
+pub struct InputKind {
+    /// Named in the error, e.g. "an image".
+    pub name: &'static str,
+    /// Files larger than this are refused before they are read.
+    pub max_bytes: u64,
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), message: format!("cannot write: {e}") };
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::Io { path: path.display().to_string(), message: "not a file path".into() })?;
-    let tmp = path.with_file_name(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io(e)
-    })
+const MIB: u64 = 1 << 20;
+const GIB: u64 = 1 << 30;
+
+/// Images: 512 MiB, or 16 bytes per pixel of `--max-pixels` when that is more. An uncompressed
+/// 16-bit RGBA image takes 8 bytes per pixel, so the limit is twice the largest image the
+/// `--max-pixels` check can accept; the default 25 000 000 pixels give 512 MiB.
+pub fn image_input(max_pixels: u64) -> InputKind {
+    InputKind { name: "an image", max_bytes: (512 * MIB).max(max_pixels.saturating_mul(16)) }
 }
 
-/// Refuses outputs that would overwrite an input.
-pub fn check_outputs(inputs: &[&Path], outputs: &[&Path]) -> Result<(), Error> {
-    let canon = |p: &Path| std::fs::canonicalize(p).ok();
-    for o in outputs {
-        let Some(co) = canon(o) else { continue };
-        for i in inputs {
-            if canon(i).as_ref() == Some(&co) {
-                return Err(Error::Io {
-                    path: o.display().to_string(),
-                    message: "output path is also an input; refusing to overwrite it".into(),
-                });
-            }
+/// Model weights (safetensors, Lightning `.ckpt`, `.pth`): 2 GiB, about 30 times the paper's
+/// largest OpenGlue model in f32.
+pub const WEIGHTS: InputKind = InputKind { name: "a weights file", max_bytes: 2 * GIB };
+
+/// Features files (and `match-pairs` cache entries): 1 GiB, over a thousand times a features file
+/// of 2048 keypoints with 128-wide descriptors.
+pub const FEATURES: InputKind = InputKind { name: "a features file", max_bytes: GIB };
+
+/// Text inputs (correspondence CSV, JSON lines, pairs files, `match-pairs` results read back to
+/// resume): 1 GiB.
+pub const TEXT: InputKind = InputKind { name: "a text input", max_bytes: GIB };
+
+/// What a file that is not a regular file is, for error messages.
+fn describe(meta: &Metadata) -> &'static str {
+    let t = meta.file_type();
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_fifo() {
+            return "a FIFO (named pipe)";
+        }
+        if t.is_char_device() {
+            return "a character device";
+        }
+        if t.is_block_device() {
+            return "a block device";
+        }
+        if t.is_socket() {
+            return "a socket";
         }
     }
-    Ok(())
+    if t.is_symlink() {
+        "a symbolic link"
+    } else if t.is_dir() {
+        "a directory"
+    } else if t.is_file() {
+        "a regular file"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// The identity of a file on unix (device and inode, shared by its hard links).
+#[cfg(unix)]
+fn file_id(meta: &Metadata) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    Some((meta.dev(), meta.ino()))
+}
+
+#[cfg(not(unix))]
+fn file_id(_meta: &Metadata) -> Option<(u64, u64)> {
+    None
+}
+
+/// Reads an input: a regular file (a symbolic link to one is followed) of at most
+/// `kind.max_bytes` bytes.
+pub fn read(path: &Path, kind: InputKind) -> Result<Vec<u8>, Error> {
+    let err = |message: String| Error::Io { path: path.display().to_string(), message };
+    let io = |e: std::io::Error| err(format!("cannot read: {e}"));
+    let check = |meta: &Metadata| {
+        if !meta.is_file() {
+            return Err(err(format!("cannot read: it is {}, not a regular file", describe(meta))));
+        }
+        if meta.len() > kind.max_bytes {
+            return Err(err(format!(
+                "cannot read: {} bytes, over the limit of {} bytes ({}) for {}",
+                meta.len(),
+                kind.max_bytes,
+                human(kind.max_bytes),
+                kind.name
+            )));
+        }
+        Ok(())
+    };
+    // Checked before opening: opening a FIFO blocks until something writes to it.
+    check(&std::fs::metadata(path).map_err(io)?)?;
+    let file = File::open(path).map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    check(&meta)?;
+    let mut bytes = Vec::new();
+    bytes
+        .try_reserve_exact(meta.len() as usize)
+        .map_err(|_| err(format!("cannot read: {} bytes do not fit in memory", meta.len())))?;
+    // `take` bounds a file that grows while it is read.
+    file.take(kind.max_bytes + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > kind.max_bytes {
+        return Err(err(format!(
+            "cannot read: it grew past the limit of {} bytes ({}) for {} while being read",
+            kind.max_bytes,
+            human(kind.max_bytes),
+            kind.name
+        )));
+    }
+    Ok(bytes)
+}
+
+fn human(bytes: u64) -> String {
+    if bytes.is_multiple_of(GIB) {
+        format!("{} GiB", bytes / GIB)
+    } else {
+        format!("{:.0} MiB", bytes as f64 / MIB as f64)
+    }
+}
+
+/// An input, as outputs are compared against it.
+struct Input {
+    path: PathBuf,
+    canonical: Option<PathBuf>,
+    id: Option<(u64, u64)>,
+}
+
+/// One output of a run.
+struct Slot {
+    flag: String,
+    path: PathBuf,
+    /// The canonical directory joined with the file name: equal for two spellings of one path.
+    key: PathBuf,
+    id: Option<(u64, u64)>,
+    temp: Option<PathBuf>,
+}
+
+/// The outputs of one run: checked when made, staged as temporary files, renamed into place by
+/// [`Outputs::commit`]. Dropped without a commit, it removes its temporary files.
+pub struct Outputs {
+    inputs: Vec<Input>,
+    slots: Vec<Slot>,
+}
+
+impl Outputs {
+    /// Checks `outputs` (flag, path) against each other and against `inputs`; see the module docs.
+    /// An input that does not exist is skipped here (reading it reports it).
+    pub fn new(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<Self, Error> {
+        let inputs = inputs
+            .iter()
+            .map(|p| Input {
+                path: p.to_path_buf(),
+                canonical: std::fs::canonicalize(p).ok(),
+                id: std::fs::metadata(p).ok().as_ref().and_then(file_id),
+            })
+            .collect();
+        let mut this = Outputs { inputs, slots: Vec::with_capacity(outputs.len()) };
+        for &(flag, path) in outputs {
+            let slot = this.check_new(flag, path)?;
+            this.slots.push(slot);
+        }
+        Ok(this)
+    }
+
+    fn check_new(&self, flag: &str, path: &Path) -> Result<Slot, Error> {
+        let err = |message: String| Error::Io { path: path.display().to_string(), message };
+        let name = match path.file_name() {
+            Some(n) if !path.as_os_str().to_string_lossy().ends_with(std::path::is_separator) => n,
+            _ => return Err(err(format!("{flag} must name a file, not a directory"))),
+        };
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let canonical_dir = std::fs::canonicalize(dir).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => {
+                err(format!("cannot write {flag}: its directory {} does not exist", dir.display()))
+            }
+            _ => err(format!("cannot write {flag}: its directory {}: {e}", dir.display())),
+        })?;
+        if !canonical_dir.is_dir() {
+            return Err(err(format!("cannot write {flag}: {} is not a directory", dir.display())));
+        }
+        let key = canonical_dir.join(name);
+        let id = self.check_target(flag, path)?;
+        for input in &self.inputs {
+            if input.canonical.as_ref() == Some(&key) || (id.is_some() && id == input.id) {
+                return Err(err(format!(
+                    "{flag} is also an input (the same file as {}); refusing to overwrite it",
+                    input.path.display()
+                )));
+            }
+        }
+        for other in &self.slots {
+            if other.key == key || (id.is_some() && id == other.id) {
+                return Err(err(format!("{} and {flag} name the same file", other.flag)));
+            }
+        }
+        Ok(Slot { flag: flag.to_string(), path: path.to_path_buf(), key, id, temp: None })
+    }
+
+    /// Checks that `path` is absent or a regular file that is not an input; its identity if it exists.
+    fn check_target(&self, flag: &str, path: &Path) -> Result<Option<(u64, u64)>, Error> {
+        let err = |message: String| Error::Io { path: path.display().to_string(), message };
+        match std::fs::symlink_metadata(path) {
+            Ok(meta) if meta.file_type().is_file() => {
+                let id = file_id(&meta);
+                if let Some(input) = self.inputs.iter().find(|i| id.is_some() && i.id == id) {
+                    return Err(err(format!(
+                        "{flag} is also an input (the same file as {}); refusing to overwrite it",
+                        input.path.display()
+                    )));
+                }
+                Ok(id)
+            }
+            Ok(meta) => Err(err(format!(
+                "refusing to write {flag}: it is {}; outputs replace only regular files or create new ones",
+                describe(&meta)
+            ))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(err(format!("cannot write {flag}: {e}"))),
+        }
+    }
+
+    /// Writes `bytes` to a new temporary file beside the output `path` (one given to [`Outputs::new`]).
+    pub fn stage(&mut self, path: &Path, bytes: &[u8]) -> Result<(), Error> {
+        let slot = self.slots.iter_mut().find(|s| s.path == path && s.temp.is_none()).ok_or_else(|| Error::Io {
+            path: path.display().to_string(),
+            message: "output staged twice or never declared".into(),
+        })?;
+        let err = |e: std::io::Error| Error::Io {
+            path: slot.path.display().to_string(),
+            message: format!("cannot write {}: {e}", slot.flag),
+        };
+        let (temp, mut file) = create_temp(&slot.path).map_err(err)?;
+        if let Err(e) = file.write_all(bytes).and_then(|_| file.flush()) {
+            drop(file);
+            let _ = std::fs::remove_file(&temp);
+            return Err(err(e));
+        }
+        slot.temp = Some(temp);
+        Ok(())
+    }
+
+    /// Renames every staged output into place, after checking once more that each target is
+    /// still absent or a regular file that is not an input.
+    pub fn commit(mut self) -> Result<(), Error> {
+        for slot in &self.slots {
+            if slot.temp.is_some() {
+                self.check_target(&slot.flag, &slot.path)?;
+            }
+        }
+        for slot in &mut self.slots {
+            let Some(temp) = &slot.temp else { continue };
+            std::fs::rename(temp, &slot.path).map_err(|e| Error::Io {
+                path: slot.path.display().to_string(),
+                message: format!("cannot write {}: {e}", slot.flag),
+            })?;
+            slot.temp = None;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Outputs {
+    fn drop(&mut self) {
+        for temp in self.slots.iter().filter_map(|s| s.temp.as_ref()) {
+            let _ = std::fs::remove_file(temp);
+        }
+    }
+}
+
+/// A new file `.<name>.<pid>-<n>.tmp` beside `path`. `create_new` refuses a name that exists, a
+/// symbolic link included, so nothing placed there beforehand is followed or overwritten.
+fn create_temp(path: &Path) -> std::io::Result<(PathBuf, File)> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    // Short enough that the temporary name stays within the usual 255-byte limit.
+    let name: String = name.chars().take(64).collect();
+    for _ in 0..100 {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let temp = path.with_file_name(format!(".{name}.{}-{n}.tmp", std::process::id()));
+        match OpenOptions::new().write(true).create_new(true).open(&temp) {
+            Ok(f) => return Ok((temp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "100 temporary names beside it exist already"))
+}
+
+/// Checks and writes a single output (the per-pair results and cache entries of `match-pairs`,
+/// which are committed one by one so that an interrupted batch resumes).
+pub fn write_one(inputs: &[&Path], flag: &str, path: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let mut outputs = Outputs::new(inputs, &[(flag, path)])?;
+    outputs.stage(path, bytes)?;
+    outputs.commit()
 }

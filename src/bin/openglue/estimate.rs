@@ -32,7 +32,7 @@ use openglue::geometry::solvers::Point;
 use openglue::Error;
 use serde::Serialize;
 
-use crate::common::{check_outputs, read, write_atomic};
+use crate::common::{read, Outputs, TEXT};
 use openglue::pipeline::{geometry_name, parse_intrinsics};
 
 use crate::args::model_kind_parser;
@@ -160,9 +160,9 @@ fn min_iterations(a: &EstimateArgs, kind: ModelKind) -> usize {
 }
 
 fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Result<(), Error> {
-    check_outputs(&[path], &[&a.output])?;
+    let mut outputs = Outputs::new(&[path], &[("--output", &a.output)])?;
     let src = path.display().to_string();
-    let bytes = read(path)?;
+    let bytes = read(path, TEXT)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let mut out = String::new();
     for (i, line) in text.lines().enumerate() {
@@ -206,7 +206,8 @@ fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Resul
         out.push_str(&serde_json::to_string(&r).map_err(|e| Error::format("<json>", e.to_string()))?);
         out.push('\n');
     }
-    write_atomic(&a.output, out.as_bytes())
+    outputs.stage(&a.output, out.as_bytes())?;
+    outputs.commit()
 }
 
 pub fn run(a: EstimateArgs) -> Result<(), Error> {
@@ -217,7 +218,7 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
     let Some(input) = &a.input else {
         return Err(Error::invalid("arguments", "--input or --batch is required"));
     };
-    check_outputs(&[input], &[&a.output])?;
+    let mut outputs = Outputs::new(&[input], &[("--output", &a.output)])?;
     let ks = match (kind, &a.k0, &a.k1) {
         (ModelKind::Essential, Some(k0), Some(k1)) => {
             Some((parse_intrinsics(k0, "--k0")?, parse_intrinsics(k1, "--k1")?))
@@ -228,7 +229,7 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
         _ => None,
     };
     let src = input.display().to_string();
-    let bytes = read(input)?;
+    let bytes = read(input, TEXT)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let (x0, x1) = parse_csv(text, &src)?;
     let m = kind.sample_size();
@@ -285,5 +286,6 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
         }
     };
     let json = serde_json::to_vec_pretty(&out).map_err(|e| Error::format("<json>", e.to_string()))?;
-    write_atomic(&a.output, &json)
+    outputs.stage(&a.output, &json)?;
+    outputs.commit()
 }

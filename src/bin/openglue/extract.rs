@@ -10,7 +10,7 @@
 //! their high byte; see `openglue::io::image`), optionally resized (`--resize`, bilinear with
 //! OpenCV's INTER_LINEAR sample positions), and described with the chosen flavour. The features
 //! file (keypoints, lafs, responses, descriptors, image_size = the size features were computed
-//! at) is written atomically; its metadata holds the flavour and parameters as JSON under
+//! at) is written through a temporary file and a rename; its metadata holds the flavour and parameters as JSON under
 //! `openglue_extract`.
 
 use std::collections::HashMap;
@@ -22,7 +22,7 @@ use openglue::pipeline::{ExtractSettings, Extractor, Flavour};
 use openglue::Error;
 
 use crate::args::{flavour_parser, parse_size};
-use crate::common::{check_outputs, read, write_atomic};
+use crate::common::{image_input, read, Outputs};
 
 #[derive(Args)]
 pub struct ExtractArgs {
@@ -49,7 +49,7 @@ pub struct ExtractArgs {
 }
 
 pub fn run(a: ExtractArgs) -> Result<(), Error> {
-    check_outputs(&[&a.image], &[&a.output])?;
+    let mut outputs = Outputs::new(&[&a.image], &[("--output", &a.output)])?;
     let source = a.image.display().to_string();
     let extractor = Extractor::new(ExtractSettings {
         flavour: a.features,
@@ -58,7 +58,7 @@ pub fn run(a: ExtractArgs) -> Result<(), Error> {
         resize: a.resize,
         max_pixels: a.max_pixels,
     })?;
-    let bytes = read(&a.image)?;
+    let bytes = read(&a.image, image_input(a.max_pixels))?;
     let features = extractor.extract_encoded(&bytes, &source)?.features;
     let [w, h] = features.image_size;
     let meta = serde_json::json!({
@@ -72,5 +72,6 @@ pub fn run(a: ExtractArgs) -> Result<(), Error> {
     let mut m = HashMap::new();
     m.insert("openglue_extract".to_string(), meta.to_string());
     let out = features.to_safetensors(Some(m))?;
-    write_atomic(&a.output, &out)
+    outputs.stage(&a.output, &out)?;
+    outputs.commit()
 }

@@ -1,8 +1,8 @@
 //! The `openglue` command line.
 //!
-//! Errors are printed as `error: …` on stderr with exit status 1 (2 for usage errors); outputs are
-//! written to a temporary file beside the target and renamed into place, so an interrupted run
-//! never leaves a truncated file, and an output path that names an input is refused.
+//! Errors are printed as `error: …` on stderr with exit status 1 (2 for usage errors). Inputs are
+//! read with a size limit; outputs are checked before any work, staged as temporary files beside
+//! their targets and renamed into place together once everything succeeded (see `common`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -17,7 +17,7 @@ mod progress;
 mod viz;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use common::{check_outputs, read, write_atomic};
+use common::{read, Outputs, FEATURES, WEIGHTS};
 use openglue::features::Features;
 use openglue::io::safetensors::{write_safetensors, OwnedTensor};
 use openglue::nn::weights::{load_weights, save_safetensors};
@@ -165,7 +165,7 @@ fn main() -> ExitCode {
 
 fn load_features(path: &Path) -> Result<Features, Error> {
     let src = path.display().to_string();
-    Features::from_safetensors(&read(path)?, &src)
+    Features::from_safetensors(&read(path, FEATURES)?, &src)
 }
 
 #[derive(Serialize)]
@@ -180,25 +180,26 @@ struct MatchesJson<'a> {
 }
 
 fn match_features(a: MatchFeaturesArgs) -> Result<(), Error> {
-    let mut outputs = vec![a.output.as_path()];
+    let mut outputs = vec![("--output", a.output.as_path())];
     if let Some(d) = &a.dump_scores {
-        outputs.push(d.as_path());
+        outputs.push(("--dump-scores", d.as_path()));
     }
-    check_outputs(&[&a.weights, &a.features0, &a.features1], &outputs)?;
+    let outputs = Outputs::new(&[&a.weights, &a.features0, &a.features1], &outputs)?;
     let mut hints = a.model.hints();
     hints.match_threshold = a.match_threshold;
-    let weights = read(&a.weights)?;
+    let weights = read(&a.weights, WEIGHTS)?;
     let wsrc = a.weights.display().to_string();
     let f0 = load_features(&a.features0)?;
     let f1 = load_features(&a.features1)?;
     match a.precision {
-        Precision::F32 => run_match::<f32>(&a, &weights, &wsrc, &hints, &f0, &f1),
-        Precision::F64 => run_match::<f64>(&a, &weights, &wsrc, &hints, &f0, &f1),
+        Precision::F32 => run_match::<f32>(&a, outputs, &weights, &wsrc, &hints, &f0, &f1),
+        Precision::F64 => run_match::<f64>(&a, outputs, &weights, &wsrc, &hints, &f0, &f1),
     }
 }
 
 fn run_match<T: Real>(
     a: &MatchFeaturesArgs,
+    mut outputs: Outputs,
     weights: &[u8],
     wsrc: &str,
     hints: &ConfigHints,
@@ -220,7 +221,7 @@ fn run_match<T: Real>(
         let (r, c) = out.log_assignment.dim();
         let values = out.log_assignment.iter().map(|v| v.to_f32().unwrap_or(f32::NAN));
         let bytes = write_safetensors(vec![("log_assignment".into(), OwnedTensor::f32(vec![r, c], values))], None)?;
-        write_atomic(path, &bytes)?;
+        outputs.stage(path, &bytes)?;
     }
     let m = &out.matches;
     let json = MatchesJson {
@@ -234,18 +235,20 @@ fn run_match<T: Real>(
     };
     let mut text = serde_json::to_string(&json).expect("matches serialise");
     text.push('\n');
-    write_atomic(&a.output, text.as_bytes())
+    outputs.stage(&a.output, text.as_bytes())?;
+    outputs.commit()
 }
 
 fn convert(a: ConvertArgs) -> Result<(), Error> {
-    check_outputs(&[&a.input], &[&a.output])?;
+    let mut outputs = Outputs::new(&[&a.input], &[("--output", &a.output)])?;
     let src = a.input.display().to_string();
-    let w = load_weights(&read(&a.input)?, &src)?;
+    let w = load_weights(&read(&a.input, WEIGHTS)?, &src)?;
     let config = MatcherConfig::infer(&w.state_dict, w.config.as_ref(), &a.model.hints())?;
     // Build the model once so that every tensor shape is checked before anything is written.
     OpenGlue::<f32>::from_state_dict(&w.state_dict, config.clone())?;
     let bytes = save_safetensors(&w.state_dict, &config)?;
-    write_atomic(&a.output, &bytes)?;
+    outputs.stage(&a.output, &bytes)?;
+    outputs.commit()?;
     eprintln!(
         "wrote {} ({} tensors; D={}, stages={}, heads={}, attention={}, side info={}, residual={}, use_offset={}); \
          heads (without FAVOR), softmax vs linear attention and use_offset cannot be read from the tensors: \

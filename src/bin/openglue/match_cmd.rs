@@ -21,7 +21,7 @@ use openglue::pipeline::{parse_intrinsics, GeometrySettings};
 use openglue::Error;
 
 use crate::args::{geometry_parser, join, Geometry, PipelineArgs};
-use crate::common::{check_outputs, read, write_atomic};
+use crate::common::{image_input, read, Outputs};
 use crate::viz;
 
 #[derive(Args)]
@@ -44,7 +44,8 @@ pub struct MatchArgs {
     /// Output JSON.
     #[arg(long, short)]
     output: PathBuf,
-    /// Also draw the matches into this PNG (image 0 left, image 1 right).
+    /// Also draw the matches into this PNG (image 0 left, image 1 right); a side-by-side picture
+    /// over 64 000 000 pixels is drawn with both images scaled down to fit.
     #[arg(long)]
     viz: Option<PathBuf>,
 }
@@ -72,24 +73,22 @@ pub fn geometry_settings(
 pub fn run(a: MatchArgs) -> Result<(), Error> {
     let start = Instant::now();
     let p = &a.pipeline;
-    let mut outputs = vec![a.output.as_path()];
+    let mut outputs = vec![("--output", a.output.as_path())];
     if let Some(v) = &a.viz {
-        if v == &a.output {
-            return Err(Error::invalid("arguments", "--viz and --output name the same file"));
-        }
-        outputs.push(v.as_path());
+        outputs.push(("--viz", v.as_path()));
     }
     let mut inputs = vec![a.image0.as_path(), a.image1.as_path()];
     if let Some(w) = &p.weights {
         inputs.push(w.as_path());
     }
-    check_outputs(&inputs, &outputs)?;
+    let mut outputs = Outputs::new(&inputs, &outputs)?;
     let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), p.threshold, p.seed)?;
     let extractor = p.extractor()?;
     let matcher = p.matcher()?;
 
     let (s0, s1) = (a.image0.display().to_string(), a.image1.display().to_string());
-    let (b0, b1) = (read(&a.image0)?, read(&a.image1)?);
+    let limit = image_input(p.max_pixels);
+    let (b0, b1) = (read(&a.image0, limit)?, read(&a.image1, limit)?);
     let t = Instant::now();
     let (g0, g1) = join(|| extractor.decode(&b0, &s0), || extractor.decode(&b1, &s1));
     let (g0, g1) = (g0?, g1?);
@@ -114,8 +113,16 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     let viz_png = if let Some(path) = &a.viz {
         let t = Instant::now();
         let (r0, r1) = join(|| viz::decode_rgb(&b0, &s0), || viz::decode_rgb(&b1, &s1));
-        let img = viz::render(&r0?, &r1?, &result);
-        let png = viz::encode_png(&img, &path.display().to_string())?;
+        let target = path.display().to_string();
+        let drawn = viz::render(&r0?, &r1?, &result, &target)?;
+        if drawn.scale < 1.0 {
+            eprintln!(
+                "note: --viz drawn at scale {:.4}: at full size the side-by-side picture would exceed {} pixels",
+                drawn.scale,
+                viz::MAX_CANVAS_PIXELS
+            );
+        }
+        let png = viz::encode_png(&drawn.image, &target)?;
         result.seconds.viz = Some(t.elapsed().as_secs_f64());
         Some((path, png))
     } else {
@@ -125,9 +132,10 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     let mut json = serde_json::to_vec(&result).map_err(|e| Error::format("<json>", e.to_string()))?;
     json.push(b'\n');
     if let Some((path, png)) = viz_png {
-        write_atomic(path, &png)?;
+        outputs.stage(path, &png)?;
     }
-    write_atomic(&a.output, &json)?;
+    outputs.stage(&a.output, &json)?;
+    outputs.commit()?;
     if result.matches.is_empty() {
         eprintln!("note: no matches ({} and {} keypoints)", result.keypoints0.len(), result.keypoints1.len());
     } else if !result.found && geom.kind.is_some() {

@@ -12,8 +12,9 @@
 //!
 //! # Outputs
 //! `<output>/<stemA>_<stemB>_<hash>.json` per pair (the schema of `openglue match`; hash: FNV-1a
-//! of the two paths; `_rot<a><b>` and the rotations in the hash for rotated pairs), written through
-//! a rename. A line that repeats an earlier pair is counted under `duplicates` and not rerun. A pair whose output exists, parses and records the
+//! of the two paths; `_rot<a><b>` and the rotations in the hash for rotated pairs), each written
+//! through a temporary file and a rename as soon as its pair is done (so that an interrupted batch
+//! resumes), never over an input, a link, a FIFO or a device. A line that repeats an earlier pair is counted under `duplicates` and not rerun. A pair whose output exists, parses and records the
 //! same settings is skipped (resume). `<output>/summary.json`: counts, `failures` (line, images,
 //! error), and with ground truth `metrics`: mean precision and matching score (squared symmetric
 //! epipolar distance of the normalised matches to the true `E = [t]ₓR` below 5e-4; OpenGlue's
@@ -42,7 +43,7 @@ use openglue::{Error, ModelKind};
 use serde::Serialize;
 
 use crate::args::{geometry_parser, par_map, Geometry, PipelineArgs};
-use crate::common::{check_outputs, read, write_atomic};
+use crate::common::{image_input, read, write_one, Outputs, FEATURES, TEXT};
 use crate::match_cmd::geometry_settings;
 use crate::progress::Progress;
 
@@ -132,8 +133,15 @@ fn file_stamp(path: &Path) -> (u64, u128) {
     (len, mtime)
 }
 
-/// Loads the features of one image from the cache, or extracts and caches them.
-fn features_for(key: &ImageKey, image_dir: &Path, cache_dir: &Path, extractor: &Extractor) -> Result<Loaded, Error> {
+/// Loads the features of one image from the cache, or extracts and caches them. `inputs` (the
+/// pairs file, the weights) are never overwritten by a cache entry.
+fn features_for(
+    key: &ImageKey,
+    image_dir: &Path,
+    cache_dir: &Path,
+    extractor: &Extractor,
+    inputs: &[&Path],
+) -> Result<Loaded, Error> {
     let t = Instant::now();
     let path = image_dir.join(&key.0);
     let source = path.display().to_string();
@@ -142,7 +150,7 @@ fn features_for(key: &ImageKey, image_dir: &Path, cache_dir: &Path, extractor: &
     let h = fnv1a64(cache_key.to_string().as_bytes());
     let cache_path = cache_dir.join(format!("{}_{h:016x}.safetensors", stem(&key.0, 60)));
     let (len, mtime) = file_stamp(&path);
-    if let Ok(bytes) = std::fs::read(&cache_path) {
+    if let Ok(bytes) = read(&cache_path, FEATURES) {
         let csrc = cache_path.display().to_string();
         let hit = (|| {
             let c = read_safetensors(&bytes, &csrc).ok()?;
@@ -162,7 +170,7 @@ fn features_for(key: &ImageKey, image_dir: &Path, cache_dir: &Path, extractor: &
             return Ok(Loaded { features: Arc::new(f), from_cache: true, seconds: t.elapsed().as_secs_f64() });
         }
     }
-    let bytes = read(&path)?;
+    let bytes = read(&path, image_input(extractor.settings().max_pixels))?;
     let img = extractor.decode(&bytes, &source)?;
     let f = extractor.extract(img, &source, key.1)?;
     let meta = serde_json::json!({
@@ -173,7 +181,9 @@ fn features_for(key: &ImageKey, image_dir: &Path, cache_dir: &Path, extractor: &
     });
     let mut m = HashMap::new();
     m.insert("openglue_cache".to_string(), meta.to_string());
-    write_atomic(&cache_path, &f.features.to_safetensors(Some(m))?)?;
+    let mut never = inputs.to_vec();
+    never.push(&path);
+    write_one(&never, "--cache", &cache_path, &f.features.to_safetensors(Some(m))?)?;
     Ok(Loaded { features: Arc::new(f), from_cache: false, seconds: t.elapsed().as_secs_f64() })
 }
 
@@ -190,7 +200,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     let extractor = pl.extractor()?;
     let settings = extractor.settings().clone();
     let src = a.pairs.display().to_string();
-    let bytes = read(&a.pairs)?;
+    let bytes = read(&a.pairs, TEXT)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let pairs = parse_pairs(text, &src)?;
     if !(pl.threshold > 0.0 && pl.threshold.is_finite()) {
@@ -231,7 +241,11 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         })?;
     }
     let summary_path = a.output.join("summary.json");
-    check_outputs(&[&a.pairs], &[&summary_path])?;
+    let mut inputs = vec![a.pairs.as_path()];
+    if let Some(w) = &pl.weights {
+        inputs.push(w.as_path());
+    }
+    let mut summary_output = Outputs::new(&inputs, &[("--output", &summary_path)])?;
 
     // Which pairs are new: outputs that exist, parse and record the same settings are kept.
     let mut seen = BTreeMap::new();
@@ -253,7 +267,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         // back from JSON, which need not round-trip exactly).
         let key = format!("{:016x}", fnv1a64(expected.to_string().as_bytes()));
         expected["key"] = key.clone().into();
-        let existing = std::fs::read(a.output.join(&name))
+        let existing = read(&a.output.join(&name), TEXT)
             .ok()
             .and_then(|b| serde_json::from_slice::<PairResult>(&b).ok())
             .filter(|r| r.settings.get("key").and_then(|k| k.as_str()) == Some(key.as_str()) && check_in_range(r));
@@ -276,7 +290,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     keys.dedup();
     let bar = Progress::new("features", keys.len());
     let loaded = par_map(&keys, |k| {
-        let r = features_for(k, &a.image_dir, &cache_dir, &extractor);
+        let r = features_for(k, &a.image_dir, &cache_dir, &extractor, &inputs);
         bar.inc();
         r
     });
@@ -311,7 +325,10 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
             r.seconds.total = t.elapsed().as_secs_f64() + l0.seconds + l1.seconds;
             let mut json = serde_json::to_vec(&r).map_err(|e| Error::format("<json>", e.to_string()))?;
             json.push(b'\n');
-            write_atomic(&a.output.join(name), &json)?;
+            let (i0, i1) = (a.image_dir.join(&p.image0), a.image_dir.join(&p.image1));
+            let mut never = inputs.clone();
+            never.extend([i0.as_path(), i1.as_path()]);
+            write_one(&never, "--output", &a.output.join(name), &json)?;
             Ok::<PairResult, Error>(r)
         })();
         bar.inc();
@@ -377,7 +394,8 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         seconds: start.elapsed().as_secs_f64(),
     };
     let json = serde_json::to_vec_pretty(&summary).map_err(|e| Error::format("<json>", e.to_string()))?;
-    write_atomic(&summary_path, &json)?;
+    summary_output.stage(&summary_path, &json)?;
+    summary_output.commit()?;
     let mut report = String::new();
     use std::fmt::Write as _;
     let _ = writeln!(
