@@ -323,3 +323,45 @@ fn viz_of_a_very_wide_and_a_very_tall_image_is_drawn_scaled_down() {
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
     assert_eq!(r["image_size0"], serde_json::json!([w, h]), "{r}");
 }
+
+#[cfg(unix)]
+#[test]
+fn match_pairs_never_writes_through_a_fifo_or_a_link() {
+    let d = tmpdir("pairs");
+    let images = d.join("images");
+    std::fs::create_dir(&images).unwrap();
+    small_images(&images);
+    let pairs = d.join("pairs.txt");
+    std::fs::write(&pairs, "a.png b.png\n").unwrap();
+    let out = d.join("out");
+    std::fs::create_dir(&out).unwrap();
+    let match_pairs = || {
+        run(bin()
+            .arg("match-pairs")
+            .arg(&pairs)
+            .arg("--image-dir")
+            .arg(&images)
+            .args(["--max-keypoints", "128", "--output"])
+            .arg(&out))
+    };
+    // The pair's result file (named as `openglue match-pairs` documents) is a FIFO.
+    let h = openglue::pipeline::fnv1a64(b"a.png\nb.png");
+    let result = out.join(format!("a_b_{h:016x}.json"));
+    let made = Command::new("mkfifo").arg(&result).status().expect("mkfifo runs");
+    assert!(made.success());
+    let o = match_pairs();
+    fails_with(&o, &["1 of 1 pairs failed", "FIFO"]);
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::symlink_metadata(&result).unwrap().file_type().is_fifo());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["failed"], 1);
+    assert!(summary["failures"][0]["error"].as_str().unwrap().contains("FIFO"), "{summary}");
+
+    // summary.json a symbolic link to the pairs file: refused before any work, the pairs file kept.
+    std::fs::remove_file(out.join("summary.json")).unwrap();
+    std::os::unix::fs::symlink(&pairs, out.join("summary.json")).unwrap();
+    let o = match_pairs();
+    fails_with(&o, &["summary.json", "symbolic link"]);
+    assert_eq!(std::fs::read(&pairs).unwrap(), b"a.png b.png\n");
+    assert!(temp_files(&out).is_empty(), "{:?}", temp_files(&out));
+}
