@@ -274,3 +274,48 @@ fn out_of_range_flags_are_usage_errors_naming_the_flag() {
     assert!(err.contains("--k1") && err.contains("fx = 1e300 px"), "{err}");
     assert!(!std::path::Path::new("unused.json").exists());
 }
+
+#[test]
+fn a_flipped_bit_in_a_torch_checkpoint_is_a_crc_error() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights/state_dict.pth");
+    let bytes = std::fs::read(path).unwrap();
+    assert!(openglue::io::torch::read_torch_checkpoint(&bytes, "w.pth").is_ok());
+    // A byte in the middle of the file lies in a tensor's data (the pickle and the directory are small).
+    let mut corrupt = bytes.clone();
+    corrupt[bytes.len() / 2] ^= 0x10;
+    let e = error_text(openglue::io::torch::read_torch_checkpoint(&corrupt, "w.pth"));
+    assert!(e.contains("w.pth") && e.contains("CRC-32 mismatch") && e.contains("corrupt"), "{e}");
+}
+
+#[test]
+fn safetensors_layout_errors_name_the_tensor() {
+    use openglue::io::safetensors::{read_safetensors, write_safetensors, OwnedTensor};
+    let good = write_safetensors(
+        vec![("weight\u{1b}[2J".into(), OwnedTensor::f32(vec![2, 3], [1., 2., 3., 4., 5., 6.]))],
+        None,
+    )
+    .unwrap();
+    assert!(read_safetensors(&good, "t.safetensors").is_ok());
+    let truncated = &good[..good.len() - 4];
+    let e = error_text(read_safetensors(truncated, "t.safetensors"));
+    assert!(e.contains("t.safetensors") && e.contains("truncated") && e.contains("\"weight\\u{1b}[2J\""), "{e}");
+    assert!(!e.contains('\u{1b}'), "the escape code is quoted, not printed: {e}");
+    let e = error_text(read_safetensors(&good[..20], "t.safetensors"));
+    assert!(e.contains("truncated: the header length says"), "{e}");
+    let e = error_text(read_safetensors(&good[..5], "t.safetensors"));
+    assert!(e.contains("5 bytes: too short"), "{e}");
+    // A header whose shape disagrees with the offsets.
+    let n = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+    let header = String::from_utf8(good[8..8 + n].to_vec()).unwrap().replace("[2,3]", "[3,3]");
+    let mut bad = (header.len() as u64).to_le_bytes().to_vec();
+    bad.extend_from_slice(header.as_bytes());
+    bad.extend_from_slice(&good[8 + n..]);
+    let e = error_text(read_safetensors(&bad, "t.safetensors"));
+    assert!(e.contains("shape [3, 3] of F32 needs 36 bytes, but data_offsets [0, 24] span 24"), "{e}");
+    // A shape claiming more values than any matcher or features file holds is refused before allocation.
+    let header = String::from_utf8(good[8..8 + n].to_vec()).unwrap().replace("[2,3]", "[4294967296,4294967296]");
+    let mut huge = (header.len() as u64).to_le_bytes().to_vec();
+    huge.extend_from_slice(header.as_bytes());
+    huge.extend_from_slice(&good[8 + n..]);
+    assert!(error_text(read_safetensors(&huge, "t.safetensors")).contains("holds more than"));
+}

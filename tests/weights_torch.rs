@@ -478,7 +478,7 @@ fn deflated_entry_is_rejected_by_name() {
         })
         .unwrap();
     bytes[cd + 10] = 8;
-    let m = expect_err(&bytes, "zip entry 'plain_default/data.pkl' is compressed (deflate)");
+    let m = expect_err(&bytes, "zip entry \"plain_default/data.pkl\" is compressed (deflate)");
     assert!(m.contains("STORED"));
 }
 
@@ -527,14 +527,14 @@ fn byte_flips_never_panic() {
 fn storage_problems() {
     // The zip entry is shorter than the storage's declared size.
     let m = expect_err(&simple(&[6], &[1], 0, 6, 10), "expected 24 bytes of storage");
-    assert!(m.contains("zip entry 'archive/data/0'") && m.contains("found 10"), "{m}");
+    assert!(m.contains("zip entry \"archive/data/0\"") && m.contains("found 10"), "{m}");
     // The view reaches past the storage.
     expect_err(&simple(&[7], &[1], 0, 6, 24), "reaches element 6, but its storage holds 6");
     expect_err(&simple(&[2, 3], &[4, 1], 0, 6, 24), "reaches element 6");
     expect_err(&simple(&[1], &[1], 6, 6, 24), "reaches element 6");
     // Missing storage entry.
     let pkl = P::new().op(b'}').mark().s("w").tensor("9", 1, 0, &[1], &[1]).op(b'u').stop();
-    expect_err(&checkpoint(&pkl, &[]), "zip entry 'archive/data/9' for storage '9' is missing");
+    expect_err(&checkpoint(&pkl, &[]), "zip entry \"archive/data/9\" for storage \"9\" is missing");
     // Negative sizes, strides, offsets and numel are rejected.
     expect_err(&simple(&[-1], &[1], 0, 6, 24), "size[0] is -1");
     expect_err(&simple(&[2], &[-1], 0, 6, 24), "stride[0] is -1");
@@ -566,7 +566,7 @@ fn absurd_sizes() {
 #[test]
 fn pickle_errors_say_which_opcode_and_where() {
     let m = expect_err(&checkpoint(b"\x80\x02}\xff.", &[]), "pickle opcode 0xff (unknown opcode) at byte offset 3");
-    assert!(m.starts_with("zip entry 'archive/data.pkl': "), "{m}");
+    assert!(m.starts_with("zip entry \"archive/data.pkl\": "), "{m}");
     expect_err(&checkpoint(b"\x80\x02}", &[]), "without a STOP opcode");
     expect_err(&checkpoint(b"\x80\x06}.", &[]), "unsupported pickle protocol 6");
     expect_err(&checkpoint(b"\x80\x05\x97.", &[]), "out-of-band buffers");
@@ -590,7 +590,7 @@ fn unsupported_tensors_in_the_state_dict_are_errors() {
         P::new().op(b'}').mark().s("q").global("torch._utils", "_rebuild_qtensor").op(b')').op(b'R').op(b'u').stop();
     expect_err(
         &checkpoint(&pkl, &[]),
-        "state dict entry 'q': torch._utils._rebuild_qtensor: unsupported tensor rebuild",
+        "state dict entry \"q\": torch._utils._rebuild_qtensor: unsupported tensor rebuild",
     );
     let pkl = P::new()
         .op(b'}')
@@ -618,7 +618,7 @@ fn unsupported_tensors_in_the_state_dict_are_errors() {
     expect_err(&checkpoint(&pkl, &[]), "data argument is a str, expected a tensor");
     // A non-string key on a tensor.
     let pkl = P::new().op(b'}').mark().int(3).tensor("0", 6, 0, &[1], &[1]).op(b'u').stop();
-    expect_err(&checkpoint(&pkl, &[("0", vec![0; 24])]), "under a int key");
+    expect_err(&checkpoint(&pkl, &[("0", vec![0; 24])]), "under an int key");
 }
 
 #[test]

@@ -167,6 +167,29 @@ impl std::error::Error for Error {
     }
 }
 
+/// `text` as an error message quotes it: in double quotes, with control and other non-printing
+/// characters escaped (`\u{1b}`, `\n`, `\u{feff}`), so that a name or a line from a hostile file
+/// cannot move the terminal's cursor, clear the screen or fake a line of output; and cut to
+/// `max_chars` characters (`…` marks the cut), so that a 10 MB line is not echoed whole.
+pub fn quoted(text: &str, max_chars: usize) -> String {
+    let mut out = String::with_capacity(text.len().min(max_chars) + 2);
+    out.push('"');
+    let mut chars = text.chars();
+    for c in chars.by_ref().take(max_chars) {
+        out.extend(c.escape_debug());
+    }
+    if chars.next().is_some() {
+        out.push('…');
+    }
+    out.push('"');
+    out
+}
+
+/// [`quoted`] with the length most messages use for a name (80 characters).
+pub fn quoted_name(text: &str) -> String {
+    quoted(text, 80)
+}
+
 /// `Result` with the crate's [`Error`].
 pub type Result<T> = std::result::Result<T, Error>;
 
@@ -174,6 +197,15 @@ pub type Result<T> = std::result::Result<T, Error>;
 mod tests {
     use super::*;
     use std::error::Error as _;
+
+    #[test]
+    fn quoting_escapes_terminal_controls_and_cuts_long_text() {
+        assert_eq!(quoted("plain.weight", 80), "\"plain.weight\"");
+        assert_eq!(quoted("\u{1b}[2J\rfake ok\n", 80), "\"\\u{1b}[2J\\rfake ok\\n\"");
+        assert_eq!(quoted("\u{feff}x0,y0", 80), "\"\\u{feff}x0,y0\"");
+        let long = "a".repeat(10_000_000);
+        assert_eq!(quoted(&long, 5), "\"aaaaa…\"");
+    }
 
     #[test]
     fn a_cause_is_the_source_and_leaves_the_text_unchanged() {

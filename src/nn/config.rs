@@ -14,7 +14,7 @@ use std::collections::BTreeSet;
 
 use serde::{Deserialize, Serialize};
 
-use crate::core::error::{Error, Result};
+use crate::core::error::{quoted_name, Error, Result};
 use crate::core::tensor::StateDict;
 use crate::features::SideInfoMethod;
 use crate::nn::attention::AttentionKind;
@@ -355,7 +355,7 @@ impl MatcherConfig {
         let unexpected: Vec<&String> =
             sd.tensors.keys().filter(|k| !expected.contains(*k) && !k.ends_with(".num_batches_tracked")).collect();
         if !unexpected.is_empty() {
-            let shown: Vec<_> = unexpected.iter().take(5).map(|s| s.as_str()).collect();
+            let shown: Vec<_> = unexpected.iter().take(5).map(|s| quoted_name(s)).collect();
             return Err(Error::format(
                 sd.source.clone(),
                 format!(

@@ -37,7 +37,7 @@ mod zip;
 
 use std::collections::HashMap;
 
-use crate::core::error::{Error, Result};
+use crate::core::error::{quoted, quoted_name, Error, Result};
 use crate::core::tensor::{StateDict, Tensor};
 use crate::io::safetensors::f16_to_f64;
 
@@ -68,20 +68,20 @@ pub fn read_torch_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
             b"big" => true,
             other => {
                 return Err(err(format!(
-                    "zip entry '{}': byte order must be 'little' or 'big', found '{}'",
-                    e.name,
-                    String::from_utf8_lossy(&other[..other.len().min(32)]).escape_debug()
+                    "zip entry {}: byte order must be 'little' or 'big', found {}",
+                    quoted_name(&e.name),
+                    quoted(&String::from_utf8_lossy(other), 32)
                 )))
             }
         },
     };
-    let context = format!("zip entry '{}'", pkl.name);
+    let context = format!("zip entry {}", quoted_name(&pkl.name));
     let p = pickle::unpickle_in(pkl.data, source, &context)?;
 
     let Object::Dict(top) = p.get(p.root()) else {
         return Err(err(format!(
-            "{context}: the saved object is a {}, expected a dict (a state dict or a Lightning checkpoint)",
-            p.get(p.root()).kind()
+            "{context}: the saved object is {}, expected a dict (a state dict or a Lightning checkpoint)",
+            p.get(p.root()).a_kind()
         )));
     };
     // Lightning: {"state_dict": {...}, ...}. A plain state dict could hold a tensor named
@@ -122,14 +122,14 @@ pub fn read_torch_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
         }
         let Some(key) = p.as_str(k) else {
             return Err(err(format!(
-                "{context}: state dict entry #{i} holds a tensor under a {} key, expected a str",
-                p.get(k).kind()
+                "{context}: state dict entry #{i} holds a tensor under {} key, expected a str",
+                p.get(k).a_kind()
             )));
         };
         let tensor = match value {
             Object::Tensor(meta) => reader.tensor(key, meta)?,
             Object::Invalid(why) => {
-                return Err(err(format!("{context}: state dict entry '{key}': {why}")));
+                return Err(err(format!("{context}: state dict entry {}: {why}", quoted_name(key))));
             }
             _ => continue,
         };
@@ -163,7 +163,7 @@ fn find_data_pkl<'a, 'b>(archive: &'b zip::Archive<'a>, source: &str) -> Result<
             format!(
                 "zip archive has {} top-level data.pkl entries ({}, ...); expected exactly one",
                 many.len(),
-                many.iter().take(3).map(|e| format!("'{}'", e.name)).collect::<Vec<_>>().join(", ")
+                many.iter().take(3).map(|e| quoted_name(&e.name)).collect::<Vec<_>>().join(", ")
             ),
         )),
     }
@@ -198,23 +198,29 @@ impl<'p, 'a> Materialiser<'p, 'a> {
             return Ok(b);
         }
         let Object::Storage(s) = self.p.get(id) else {
-            return Err(self.err(format!("state dict entry '{key}': its storage is not a storage")));
+            return Err(self.err(format!("state dict entry {}: its storage is not a storage", quoted_name(key))));
         };
         let skey = self.p.as_str(s.key).unwrap_or("");
         let name = format!("{}data/{skey}", self.prefix);
         let entry = self.archive.get(&name).ok_or_else(|| {
-            self.err(format!("state dict entry '{key}': zip entry '{name}' for storage '{skey}' is missing"))
+            self.err(format!(
+                "state dict entry {}: zip entry {} for storage {} is missing",
+                quoted_name(key),
+                quoted_name(&name),
+                quoted_name(skey)
+            ))
         })?;
+        let name = quoted_name(&name);
         let need = s.numel.checked_mul(s.dtype.size() as u64).ok_or_else(|| {
             self.err(format!(
-                "zip entry '{name}': storage of {} {} elements overflows a 64-bit byte count",
+                "zip entry {name}: storage of {} {} elements overflows a 64-bit byte count",
                 s.numel,
                 s.dtype.name()
             ))
         })?;
         if (entry.data.len() as u64) < need {
             return Err(self.err(format!(
-                "zip entry '{name}': expected {need} bytes of storage ({} {} elements), found {}",
+                "zip entry {name}: expected {need} bytes of storage ({} {} elements), found {}",
                 s.numel,
                 s.dtype.name(),
                 entry.data.len()
@@ -227,7 +233,7 @@ impl<'p, 'a> Materialiser<'p, 'a> {
 
     fn tensor(&mut self, key: &str, meta: &TensorMeta) -> Result<Tensor> {
         let p = self.p;
-        let what = format!("state dict entry '{key}'");
+        let what = format!("state dict entry {}", quoted_name(key));
         // TensorMeta guarantees tuples of non-negative ints of equal length.
         let (Some(size), Some(stride)) = (p.int_tuple(meta.size), p.int_tuple(meta.stride)) else {
             return Err(self.err(format!("{what}: size or stride is not a tuple of ints")));

@@ -27,7 +27,7 @@
 
 use std::collections::HashMap;
 
-use crate::core::error::{Error, Result};
+use crate::core::error::{quoted, Error, Result};
 
 /// Index of an object in [`Pickle`]'s arena.
 pub type ObjId = usize;
@@ -217,6 +217,13 @@ pub enum Object {
 }
 
 impl Object {
+    /// [`Object::kind`] with its indefinite article ("an int", "a dict"), for messages.
+    pub fn a_kind(&self) -> String {
+        let kind = self.kind();
+        let article = if kind.starts_with(['a', 'e', 'i', 'o', 'u']) { "an" } else { "a" };
+        format!("{article} {kind}")
+    }
+
     /// A short name of the kind of object, for messages.
     pub fn kind(&self) -> &'static str {
         match self {
@@ -628,7 +635,7 @@ impl<'a> Machine<'a> {
             b'F' => {
                 let line = self.line()?;
                 let t = std::str::from_utf8(trim(line)).map_err(|_| "float text is not ASCII".to_string())?;
-                let v: f64 = t.parse().map_err(|_| format!("'{}' is not a float", t.escape_debug()))?;
+                let v: f64 = t.parse().map_err(|_| format!("{} is not a float", quoted(t, 40)))?;
                 self.push_new(Object::Float(v))?;
             }
             b'G' => {
@@ -738,7 +745,7 @@ impl<'a> Machine<'a> {
                 match &mut self.objects[target] {
                     Object::Set(v) => v.extend(items),
                     Object::Opaque { .. } => {}
-                    o => return Err(format!("ADDITEMS target is a {}, expected a set", o.kind())),
+                    o => return Err(format!("ADDITEMS target is {}, expected a set", o.a_kind())),
                 }
             }
             0x91 => {
@@ -886,7 +893,7 @@ impl<'a> Machine<'a> {
         match &mut self.objects[target] {
             Object::List(v) => v.extend(items),
             Object::Opaque { .. } => {}
-            o => return Err(format!("append target is a {}, expected a list", o.kind())),
+            o => return Err(format!("append target is {}, expected a list", o.a_kind())),
         }
         Ok(())
     }
@@ -895,7 +902,7 @@ impl<'a> Machine<'a> {
         match &mut self.objects[target] {
             Object::Dict(v) => v.extend(items),
             Object::Opaque { .. } => {}
-            o => return Err(format!("item assignment target is a {}, expected a dict", o.kind())),
+            o => return Err(format!("item assignment target is {}, expected a dict", o.a_kind())),
         }
         Ok(())
     }
@@ -909,7 +916,7 @@ impl<'a> Machine<'a> {
     fn qual(&self, id: ObjId) -> String {
         match self.global_name(id) {
             Some((m, n)) => format!("{}.{}", short(m), short(n)),
-            None => format!("a {}", self.kind(id)),
+            None => self.objects[id].a_kind(),
         }
     }
 
@@ -962,7 +969,7 @@ impl<'a> Machine<'a> {
         let invalid = |m: String| Made::New(Object::Invalid(format!("{}: {m}", self.qual(callable))));
         let bad_arity = |expected: &str| match n_args {
             Some(n) => invalid(format!("{n} arguments, expected {expected}")),
-            None => invalid(format!("arguments are a {}, expected a tuple", self.kind(args))),
+            None => invalid(format!("arguments are {}, expected a tuple", self.objects[args].a_kind())),
         };
         Ok(match callee {
             Callee::Other => opaque,
@@ -991,7 +998,7 @@ impl<'a> Machine<'a> {
             Callee::RebuildParameter(want) => match n_args {
                 Some(n) if n == want => match &self.objects[arg(0)] {
                     Object::Tensor(_) | Object::Invalid(_) => Made::Existing(arg(0)),
-                    o => invalid(format!("data argument is a {}, expected a tensor", o.kind())),
+                    o => invalid(format!("data argument is {}, expected a tensor", o.a_kind())),
                 },
                 _ => bad_arity(if want == 3 { "3" } else { "4" }),
             },
@@ -1036,7 +1043,7 @@ impl<'a> Machine<'a> {
         let storage_dtype = match &self.objects[storage] {
             Object::Storage(s) => s.dtype,
             Object::Invalid(_) => return Err(RebuildError::Pass(storage)),
-            o => return Err(msg(format!("storage argument is a {}, expected a storage persistent id", o.kind()))),
+            o => return Err(msg(format!("storage argument is {}, expected a storage persistent id", o.a_kind()))),
         };
         let offset = match self.objects[a[1]] {
             Object::Int(v) if v >= 0 => v as u64,
@@ -1063,7 +1070,7 @@ impl<'a> Machine<'a> {
     /// Checks that `id` is a tuple of at most MAX_NDIM non-negative ints; returns its length.
     fn dims(&self, id: ObjId, what: &str) -> std::result::Result<usize, RebuildError> {
         let Object::Tuple(items) = &self.objects[id] else {
-            return Err(RebuildError::Msg(format!("{what} is a {}, expected a tuple", self.kind(id))));
+            return Err(RebuildError::Msg(format!("{what} is {}, expected a tuple", self.objects[id].a_kind())));
         };
         if items.len() > MAX_NDIM {
             return Err(RebuildError::Msg(format!(
@@ -1089,7 +1096,7 @@ impl<'a> Machine<'a> {
     fn persistent(&self, pid: ObjId) -> Object {
         let bad = |m: String| Object::Invalid(format!("storage persistent id: {m}"));
         let Object::Tuple(t) = &self.objects[pid] else {
-            return bad(format!("is a {}, expected a tuple", self.kind(pid)));
+            return bad(format!("is {}, expected a tuple", self.objects[pid].a_kind()));
         };
         let is_storage = match t.first().map(|&i| &self.objects[i]) {
             Some(Object::Str(s)) => s == "storage",
@@ -1110,13 +1117,13 @@ impl<'a> Machine<'a> {
                 None => return bad(format!("unsupported storage type {}.{}", short(m), short(n))),
             },
             Some(_) => return bad(format!("storage type {} is not a torch storage class", self.qual(t[1]))),
-            None => return bad(format!("storage type is a {}, expected a global", self.kind(t[1]))),
+            None => return bad(format!("storage type is {}, expected a global", self.objects[t[1]].a_kind())),
         };
         if !matches!(self.objects[t[2]], Object::Str(_)) {
-            return bad(format!("key is a {}, expected a str", self.kind(t[2])));
+            return bad(format!("key is {}, expected a str", self.objects[t[2]].a_kind()));
         }
         if !matches!(self.objects[t[3]], Object::Str(_) | Object::Bytes(_)) {
-            return bad(format!("location is a {}, expected a str", self.kind(t[3])));
+            return bad(format!("location is {}, expected a str", self.objects[t[3]].a_kind()));
         }
         let numel = match self.objects[t[4]] {
             Object::Int(v) if v >= 0 => v as u64,
@@ -1164,12 +1171,11 @@ fn global_name(objects: &[Object], id: ObjId) -> Option<(&str, &str)> {
     }
 }
 
-/// At most 100 characters of `s`, for messages.
+/// At most 100 characters of `s`, for messages, with control and non-printing characters escaped
+/// (a hostile global name cannot drive the terminal).
 fn short(s: &str) -> String {
-    match s.char_indices().nth(100) {
-        Some((i, _)) => format!("{}...", &s[..i]),
-        None => s.to_string(),
-    }
+    let q = quoted(s, 100);
+    q[1..q.len() - 1].to_string()
 }
 
 enum RebuildError {
@@ -1181,7 +1187,7 @@ fn describe_int(o: &Object) -> String {
     match o {
         Object::Int(v) => v.to_string(),
         Object::BigInt => "an integer outside the 64-bit range".to_string(),
-        o => format!("a {}", o.kind()),
+        o => o.a_kind(),
     }
 }
 
@@ -1217,7 +1223,7 @@ fn parse_int(t: &[u8]) -> R<Object> {
         _ => (false, t),
     };
     if digits.is_empty() || !digits.iter().all(u8::is_ascii_digit) {
-        return Err(format!("'{}' is not a decimal integer", String::from_utf8_lossy(t).escape_debug()));
+        return Err(format!("{} is not a decimal integer", quoted(&String::from_utf8_lossy(t), 40)));
     }
     let mut v: i128 = 0;
     for &d in digits {
@@ -1233,7 +1239,7 @@ fn parse_int(t: &[u8]) -> R<Object> {
 fn parse_index(line: &[u8]) -> R<u64> {
     match parse_int(trim(line))? {
         Object::Int(v) if v >= 0 => Ok(v as u64),
-        _ => Err(format!("'{}' is not a valid memo index", String::from_utf8_lossy(line).escape_debug())),
+        _ => Err(format!("{} is not a valid memo index", quoted(&String::from_utf8_lossy(line), 40))),
     }
 }
 

@@ -5,15 +5,15 @@
 //! no encryption, no multi-disk archives, no file system access.
 //!
 //! Every offset and length comes from the untrusted file, so each one is checked against the
-//! buffer before use; sizes are carried as `u64` until that check has passed. CRC-32 fields are
-//! not verified: torch can write archives with CRC computation switched off
-//! (`torch.utils.serialization.config.save.compute_crc32 = False`) and does not check them on
-//! load either; the structural checks here plus the tensor-size checks in the caller are what
-//! catch truncation and corruption.
+//! buffer before use; sizes are carried as `u64` until that check has passed. Every entry's
+//! CRC-32 is verified, so a flipped bit in a tensor is an error, not changed weights. The one
+//! exception is a stored CRC of 0: torch writes 0 when it saves with checksums switched off
+//! (`torch.utils.serialization.config.save.compute_crc32 = False`), and such an entry can only
+//! be checked structurally.
 
 use std::collections::HashMap;
 
-use crate::core::error::{Error, Result};
+use crate::core::error::{quoted_name, Error, Result};
 
 const EOCD_SIG: u32 = 0x0605_4b50;
 const ZIP64_LOCATOR_SIG: u32 = 0x0706_4b50;
@@ -185,7 +185,7 @@ pub fn read_archive<'a>(bytes: &'a [u8], source: &str) -> Result<Archive<'a>> {
         pos = entry.next;
         let name = entry.name.clone();
         if by_name.insert(name.clone(), entries.len()).is_some() {
-            return Err(err(format!("zip entry '{name}' appears twice in the central directory")));
+            return Err(err(format!("zip entry {} appears twice in the central directory", quoted_name(&name))));
         }
         entries.push(Entry { name, data: local_data(bytes, &entry, source)? });
     }
@@ -196,6 +196,8 @@ struct CentralEntry {
     name: String,
     /// Where the name's raw bytes are, to compare with the local header's copy.
     raw_name: std::ops::Range<usize>,
+    /// The stored CRC-32 of the data; 0 when torch saved with `compute_crc32 = False`.
+    crc32: u32,
     method: u16,
     flags: u16,
     compressed: u64,
@@ -236,6 +238,8 @@ fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, sourc
         )));
     }
     let name = String::from_utf8_lossy(&bytes[name_at..name_at + name_len]).into_owned();
+    let shown = quoted_name(&name);
+    let crc32 = f32_(16);
     let extra = &bytes[name_at + name_len..name_at + name_len + extra_len];
 
     // Zip64 extra field: 8-byte replacements, in this order, for exactly those 32-bit fields
@@ -250,7 +254,7 @@ fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, sourc
             let id = le16(extra, at).unwrap_or(0);
             let len = le16(extra, at + 2).unwrap_or(0) as usize;
             let body = extra.get(at + 4..at + 4 + len).ok_or_else(|| {
-                err(format!("zip entry '{name}': extra field 0x{id:04x} runs past the end of the extra data"))
+                err(format!("zip entry {shown}: extra field 0x{id:04x} runs past the end of the extra data"))
             })?;
             if id == 0x0001 {
                 found = true;
@@ -258,7 +262,7 @@ fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, sourc
                 let mut take = |want: &mut bool, slot: &mut u64, what: &str| -> Result<()> {
                     if *want {
                         *slot = le64(body, p).ok_or_else(|| {
-                            err(format!("zip entry '{name}': zip64 extra field too short for the {what}"))
+                            err(format!("zip entry {shown}: zip64 extra field too short for the {what}"))
                         })?;
                         p += 8;
                         *want = false;
@@ -274,16 +278,17 @@ fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, sourc
         }
         if !found {
             return Err(err(format!(
-                "zip entry '{name}': 32-bit size or offset fields hold the zip64 marker but there is no zip64 extra field"
+                "zip entry {shown}: 32-bit size or offset fields hold the zip64 marker but there is no zip64 extra field"
             )));
         }
     }
     if disk != 0 && disk != 0xFFFF {
-        return Err(err(format!("zip entry '{name}': lies on disk {disk}; multi-disk archives are not supported")));
+        return Err(err(format!("zip entry {shown}: lies on disk {disk}; multi-disk archives are not supported")));
     }
     Ok(CentralEntry {
         name,
         raw_name: name_at..name_at + name_len,
+        crc32,
         method,
         flags,
         compressed,
@@ -295,9 +300,9 @@ fn read_central_entry(bytes: &[u8], pos: usize, cd_end: usize, index: u64, sourc
 
 fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a [u8]> {
     let err = |m: String| Error::format(source, m);
-    let name = &e.name;
+    let name = quoted_name(&e.name);
     if e.flags & 0x0001 != 0 {
-        return Err(err(format!("zip entry '{name}' is encrypted, which torch never writes")));
+        return Err(err(format!("zip entry {name} is encrypted, which torch never writes")));
     }
     if e.method != 0 {
         let what = match e.method {
@@ -308,18 +313,18 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
             m => format!("method {m}"),
         };
         return Err(err(format!(
-            "zip entry '{name}' is compressed ({what}); only STORED entries are supported, as written by torch.save"
+            "zip entry {name} is compressed ({what}); only STORED entries are supported, as written by torch.save"
         )));
     }
     if e.compressed != e.uncompressed {
         return Err(err(format!(
-            "zip entry '{name}' is STORED but its compressed size {} differs from its size {}",
+            "zip entry {name} is STORED but its compressed size {} differs from its size {}",
             e.compressed, e.uncompressed
         )));
     }
     let header = span(e.local_offset, LOCAL_MIN_LEN as u64, bytes.len()).ok_or_else(|| {
         err(format!(
-            "zip entry '{name}': local header at byte offset {} lies outside the archive ({} bytes)",
+            "zip entry {name}: local header at byte offset {} lies outside the archive ({} bytes)",
             e.local_offset,
             bytes.len()
         ))
@@ -327,22 +332,99 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
     let at = header.start;
     if le32(bytes, at) != Some(LOCAL_SIG) {
         return Err(err(format!(
-            "zip entry '{name}': expected a local header (signature 0x04034b50) at byte offset {at}"
+            "zip entry {name}: expected a local header (signature 0x04034b50) at byte offset {at}"
         )));
     }
     let name_len = le16(bytes, at + 26).unwrap_or(0) as u64;
     let extra_len = le16(bytes, at + 28).unwrap_or(0) as u64;
     let local_name = span(at as u64 + LOCAL_MIN_LEN as u64, name_len, bytes.len());
     if local_name.is_none_or(|r| bytes[r] != bytes[e.raw_name.clone()]) {
-        return Err(err(format!("zip entry '{name}': the local header at byte offset {at} names a different entry")));
+        return Err(err(format!("zip entry {name}: the local header at byte offset {at} names a different entry")));
     }
     let data_start = at as u64 + LOCAL_MIN_LEN as u64 + name_len + extra_len;
     let data = span(data_start, e.compressed, bytes.len()).ok_or_else(|| {
         err(format!(
-            "zip entry '{name}': {} bytes of data at byte offset {data_start} run past the end of the archive ({} bytes)",
+            "zip entry {name}: {} bytes of data at byte offset {data_start} run past the end of the archive ({} bytes)",
             e.compressed,
             bytes.len()
         ))
     })?;
-    Ok(&bytes[data])
+    let data = &bytes[data];
+    // torch writes 0 when it saves without checksums; any other value must match.
+    if e.crc32 != 0 {
+        let computed = crc32(data);
+        if computed != e.crc32 {
+            return Err(err(format!(
+                "zip entry {name}: CRC-32 mismatch (stored 0x{:08x}, computed 0x{computed:08x}): the file is corrupt",
+                e.crc32
+            )));
+        }
+    }
+    Ok(data)
+}
+
+/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320), as zip stores it; slicing by 8 bytes, so
+/// that an 8 MB checkpoint costs milliseconds.
+fn crc32(data: &[u8]) -> u32 {
+    static TABLES: std::sync::OnceLock<[[u32; 256]; 8]> = std::sync::OnceLock::new();
+    let t = TABLES.get_or_init(|| {
+        let mut t = [[0u32; 256]; 8];
+        for (i, slot) in t[0].iter_mut().enumerate() {
+            let mut c = i as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+            *slot = c;
+        }
+        for k in 1..8 {
+            let (done, rest) = t.split_at_mut(k);
+            for (next, &prev) in rest[0].iter_mut().zip(done[k - 1].iter()) {
+                *next = (prev >> 8) ^ done[0][(prev & 0xFF) as usize];
+            }
+        }
+        t
+    });
+    let mut c = !0u32;
+    let mut chunks = data.chunks_exact(8);
+    for b in chunks.by_ref() {
+        let lo = c ^ u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        c = t[7][(lo & 0xFF) as usize]
+            ^ t[6][((lo >> 8) & 0xFF) as usize]
+            ^ t[5][((lo >> 16) & 0xFF) as usize]
+            ^ t[4][(lo >> 24) as usize]
+            ^ t[3][b[4] as usize]
+            ^ t[2][b[5] as usize]
+            ^ t[1][b[6] as usize]
+            ^ t[0][b[7] as usize];
+    }
+    for &b in chunks.remainder() {
+        c = t[0][((c ^ b as u32) & 0xFF) as usize] ^ (c >> 8);
+    }
+    !c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crc32_is_zips() {
+        // The standard check value of CRC-32/ISO-HDLC, and lengths around the 8-byte blocks.
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crc32(b""), 0);
+        let data: Vec<u8> = (0..1000u32).map(|i| (i * 7 + 3) as u8).collect();
+        let bytewise = |d: &[u8]| {
+            let mut c = !0u32;
+            for &b in d {
+                c ^= b as u32;
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        };
+        for n in [1, 7, 8, 9, 15, 16, 17, 999, 1000] {
+            assert_eq!(crc32(&data[..n]), bytewise(&data[..n]), "{n} bytes");
+        }
+    }
 }
