@@ -319,3 +319,50 @@ fn safetensors_layout_errors_name_the_tensor() {
     huge.extend_from_slice(&good[8 + n..]);
     assert!(error_text(read_safetensors(&huge, "t.safetensors")).contains("holds more than"));
 }
+
+/// A PNG file: signature, IHDR for `w × h` with `bit_depth` and `color_type`, then `rest`
+/// (chunks already framed), then IEND. CRCs are computed.
+fn png(w: u32, h: u32, bit_depth: u8, color_type: u8, rest: &[u8]) -> Vec<u8> {
+    fn crc(data: &[u8]) -> u32 {
+        let mut c = !0u32;
+        for &b in data {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+        }
+        !c
+    }
+    let chunk = |kind: &[u8], body: &[u8]| {
+        let mut c = (body.len() as u32).to_be_bytes().to_vec();
+        let mut typed = kind.to_vec();
+        typed.extend_from_slice(body);
+        c.extend_from_slice(&typed);
+        c.extend_from_slice(&crc(&typed).to_be_bytes());
+        c
+    };
+    let mut ihdr = w.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[bit_depth, color_type, 0, 0, 0]);
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    out.extend(chunk(b"IHDR", &ihdr));
+    out.extend_from_slice(rest);
+    out.extend(chunk(b"IEND", &[]));
+    out
+}
+
+#[test]
+fn image_header_errors_are_plain_and_consistent() {
+    use openglue::io::image::decode_gray_opencv;
+    let e = error_text(decode_gray_opencv(&png(2_147_483_647, 1, 8, 0, &[]), "wide.png", 25_000_000));
+    assert!(e.contains("wide.png") && e.contains("2147483647×1") && e.contains("--max-pixels"), "{e}");
+    let e = error_text(decode_gray_opencv(b"P5\n0 64\n255\n", "empty.pgm", 25_000_000));
+    assert!(e.contains("empty.pgm") && e.contains("expected at least 2×2"), "{e}");
+    // An invalid colour type and a corrupt (CRC-failing) chunk: no Rust debug output in the message.
+    let e = error_text(decode_gray_opencv(&png(4, 4, 8, 24, &[]), "odd.png", 25_000_000));
+    assert!(e.contains("odd.png") && !e.contains(['{', '`']), "{e}");
+    let mut corrupt = png(4, 4, 8, 0, &[0, 0, 0, 2, b'I', b'D', b'A', b'T', 0x78, 0x9c, 0, 0, 0, 0]);
+    corrupt[40] ^= 0xff;
+    let e = error_text(decode_gray_opencv(&corrupt, "crc.png", 25_000_000));
+    assert!(e.contains("crc.png") && e.contains("corrupt or truncated") && !e.contains(['{', '`']), "{e}");
+}

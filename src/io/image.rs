@@ -47,26 +47,40 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
     if r.format() == Some(image::ImageFormat::Jpeg) {
         check_jpeg_complete(bytes, source)?;
     }
-    let (w, h) = r
-        .into_dimensions()
-        .map_err(|e| Error::io_with_source(source, format!("cannot read the image header: {e}"), e))?;
-    let pixels = w as u64 * h as u64;
-    if pixels == 0 {
-        return Err(err(source, format!("image is {w}×{h}, expected at least 1×1 pixels")));
+    let format = r.format();
+    let check_size = |w: u32, h: u32| {
+        let pixels = w as u64 * h as u64;
+        if pixels == 0 {
+            // Extraction needs 2×2 (OpenGlue divides by W − 1 and H − 1); a 1×1 image may still be resized.
+            return Err(err(source, format!("image is {w}×{h} pixels, expected at least 2×2")));
+        }
+        if pixels > max_pixels {
+            return Err(err(
+                source,
+                format!("image is {w}×{h} = {pixels} pixels, more than the limit of {max_pixels} (see --max-pixels)"),
+            ));
+        }
+        Ok(pixels)
+    };
+    // The PNG decoder sizes its row buffers while it reads the header, so a 2147483647×1 header
+    // would fail on the decoder's memory limit before the pixel limit could be checked; IHDR sits
+    // at a fixed place, so it is read here first.
+    if let Some((w, h)) = png_dimensions(bytes) {
+        check_size(w, h)?;
     }
-    if pixels > max_pixels {
-        return Err(err(
-            source,
-            format!("image is {w}×{h} = {pixels} pixels, more than the limit of {max_pixels} (see --max-pixels)"),
-        ));
-    }
+    let (w, h) = r.into_dimensions().map_err(|e| {
+        let m = format!("cannot read the image header: {}", describe_image_error(&e, format));
+        Error::io_with_source(source, m, e)
+    })?;
+    let pixels = check_size(w, h)?;
     let mut r = reader()?;
     let mut limits = image::Limits::default();
     limits.max_alloc = Some((pixels * 16).max(1 << 20));
     r.limits(limits);
-    let img = r
-        .decode()
-        .map_err(|e| Error::io_with_source(source, format!("cannot decode image (truncated or corrupt?): {e}"), e))?;
+    let img = r.decode().map_err(|e| {
+        let m = format!("cannot decode the image: {}", describe_image_error(&e, format));
+        Error::io_with_source(source, m, e)
+    })?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let gray = |r: u32, g: u32, b: u32| ((r * 9798 + g * 19235 + b * 3735 + 16384) >> 15) as f32;
     let px: Vec<f32> = match &img {
@@ -98,6 +112,39 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
         }
     };
     Ok(GrayImage { width: w, height: h, pixels: px })
+}
+
+/// Width and height from a PNG's IHDR chunk, which the format requires first, at bytes 16..24;
+/// `None` when `bytes` do not start like a PNG.
+fn png_dimensions(bytes: &[u8]) -> Option<(u32, u32)> {
+    if bytes.len() < 24 || &bytes[..8] != b"\x89PNG\r\n\x1a\n" || &bytes[12..16] != b"IHDR" {
+        return None;
+    }
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().expect("4 bytes"));
+    Some((be(16), be(20)))
+}
+
+/// An `image` crate error in the crate's own words. The decoders' texts quote Rust debug output
+/// ("ChunkType { type: IDAT, … }", "`Unknown(24)`"), which says nothing to a user; the detail is
+/// kept only when it is plain text, and the error itself stays the message's source.
+fn describe_image_error(e: &image::ImageError, format: Option<image::ImageFormat>) -> String {
+    use image::ImageError as E;
+    let name = format.map_or("image".to_string(), |f| format!("{f:?}").to_uppercase());
+    let detail = e.to_string();
+    let plain = detail.len() <= 160
+        && !detail.contains(['{', '}', '`', '(', ')'])
+        && detail.chars().all(|c| c == ' ' || c.is_ascii_graphic());
+    let detail = if plain { format!(" ({detail})") } else { String::new() };
+    match e {
+        E::Decoding(_) => format!("the {name} data is corrupt or truncated{detail}"),
+        E::Unsupported(_) => format!(
+            "the {name} file uses a feature the decoder does not support, such as an unusual colour type or bit \
+             depth{detail}; expected 8- or 16-bit grey, RGB or RGBA"
+        ),
+        E::Limits(_) => format!("decoding this {name} needs more memory than its pixel count allows{detail}"),
+        E::IoError(_) => format!("the {name} data ends early (truncated){detail}"),
+        E::Parameter(_) | E::Encoding(_) => format!("the {name} file is invalid{detail}"),
+    }
 }
 
 /// Walks the JPEG marker segments from SOI to the first start-of-scan (skipping APPn segments,
