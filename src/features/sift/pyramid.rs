@@ -71,6 +71,14 @@ pub fn gaussian_kernel(sigma: f64) -> Vec<f32> {
 
 const BAND: usize = 64;
 
+/// Planes with at least this many pixels are blurred without a full-size intermediate: each work
+/// unit runs the row pass over its own rows plus the kernel's halo, then the column pass from that
+/// band. Recomputing the halo rows costs ~2r/BAND_LOW_MEMORY of the row pass (r ≤ 13 here), so
+/// smaller planes, whose intermediate is cheap to hold, keep the one-pass layout. 2²⁴ pixels is
+/// the doubled octave-0 plane of a 4-megapixel photo (64 MB per plane).
+pub const LOW_MEMORY_PLANE_PIXELS: usize = 1 << 24;
+const BAND_LOW_MEMORY: usize = 128;
+
 /// Reusable f32 buffers. A pyramid of a 960×720 photo touches well over 100 MB; memory fresh from
 /// the allocator page-faults on first touch (measured: ~20% of the single-thread extraction time
 /// was system time), so planes that are no longer needed are handed back and reused.
@@ -90,6 +98,12 @@ impl BufferPool {
                 let mut v = self.free.swap_remove(i);
                 v.truncate(len);
                 v.resize(len, 0.0);
+                // A plane of the next octave is a quarter of the size: the rest of a buffer that
+                // large would stay resident unused, so it goes back to the system (realloc
+                // shrinks in place, the pages kept are already mapped).
+                if v.capacity() > 2 * len {
+                    v.shrink_to_fit();
+                }
                 v
             }
             // calloc'ed: pages are mapped lazily, by whichever work unit writes them first.
@@ -105,72 +119,88 @@ impl BufferPool {
 
 /// Separable Gaussian blur with OpenCV's kernel and `BORDER_REFLECT_101`.
 pub fn gaussian_blur(src: &GrayImage, sigma: f64) -> GrayImage {
-    let mut pool = BufferPool::default();
-    blur_impl(src, sigma, &mut pool, None)
+    gaussian_blur_pooled(src, sigma, &mut BufferPool::default())
 }
 
-/// [`gaussian_blur`] of `src`, together with the difference `blurred − src` (a DoG layer),
-/// computed band by band while the blurred rows are still in cache. Buffers come from `pool`.
-pub fn gaussian_blur_and_difference(src: &GrayImage, sigma: f64, pool: &mut BufferPool) -> (GrayImage, GrayImage) {
-    let mut diff = pool.take(src.width * src.height);
-    let blurred = blur_impl(src, sigma, pool, Some(&mut diff));
-    (blurred, GrayImage { width: src.width, height: src.height, pixels: diff })
+/// [`gaussian_blur`] with its buffers from `pool`. Every output pixel is computed by the same
+/// operations whichever layout (see [`LOW_MEMORY_PLANE_PIXELS`]) and band it falls in.
+pub fn gaussian_blur_pooled(src: &GrayImage, sigma: f64, pool: &mut BufferPool) -> GrayImage {
+    blur_with_layout(src, sigma, pool, src.width * src.height >= LOW_MEMORY_PLANE_PIXELS)
 }
 
-fn blur_impl(src: &GrayImage, sigma: f64, pool: &mut BufferPool, diff: Option<&mut Vec<f32>>) -> GrayImage {
+fn blur_with_layout(src: &GrayImage, sigma: f64, pool: &mut BufferPool, low_memory: bool) -> GrayImage {
     let k = gaussian_kernel(sigma);
     let r = k.len() / 2;
     // Taps from the centre outwards: side[0] = k_r, side[j] = k_{r+j}.
     let side = &k[r..];
     let (w, h) = (src.width, src.height);
-    let mut tmp = pool.take(w * h);
-    let bands = h.div_ceil(BAND);
-    // Row pass.
-    let tp = SharedMut(tmp.as_mut_ptr());
     let xidx: Vec<usize> = (0..w + 2 * r).map(|i| reflect101(i as isize - r as isize, w)).collect();
-    for_each_unit(bands, |b| {
-        let mut padded = vec![0f32; w + 2 * r];
-        for y in b * BAND..((b + 1) * BAND).min(h) {
-            let row = src.row(y);
-            padded[r..r + w].copy_from_slice(row);
-            for i in (0..r).chain(r + w..w + 2 * r) {
-                padded[i] = row[xidx[i]];
-            }
-            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
-            let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
-            let taps: Vec<(&[f32], &[f32])> =
-                (0..=r).map(|j| (&padded[r + j..r + j + w], &padded[r - j..r - j + w])).collect();
-            symmetric_fir(out, side, &taps);
+    let row_pass = |y: usize, padded: &mut [f32], out: &mut [f32]| {
+        let row = src.row(y);
+        padded[r..r + w].copy_from_slice(row);
+        for i in (0..r).chain(r + w..w + 2 * r) {
+            padded[i] = row[xidx[i]];
         }
-    });
-    // Column pass (and the difference, when asked for).
+        let taps: Vec<(&[f32], &[f32])> =
+            (0..=r).map(|j| (&padded[r + j..r + j + w], &padded[r - j..r - j + w])).collect();
+        symmetric_fir(out, side, &taps);
+    };
+    // Column pass of output row `y`; `tmp` holds the row-pass rows from row `first` on.
+    let column_pass = |y: usize, tmp: &[f32], first: usize, out: &mut [f32]| {
+        let row = |t: usize| &tmp[(t - first) * w..(t - first + 1) * w];
+        let taps: Vec<(&[f32], &[f32])> = (0..=r)
+            .map(|j| (row(reflect101(y as isize - j as isize, h)), row(reflect101(y as isize + j as isize, h))))
+            .collect();
+        symmetric_fir(out, side, &taps);
+    };
     let mut dst = pool.take(w * h);
     let dp = SharedMut(dst.as_mut_ptr());
-    let diffp = diff.map(|d| SharedMut(d.as_mut_ptr()));
-    let tmp_ref = &tmp;
-    for_each_unit(bands, |b| {
-        let tmp = tmp_ref;
-        for y in b * BAND..((b + 1) * BAND).min(h) {
-            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst (and diff) only.
-            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
-            let taps: Vec<(&[f32], &[f32])> = (0..=r)
-                .map(|j| {
-                    let up = reflect101(y as isize - j as isize, h);
-                    let dn = reflect101(y as isize + j as isize, h);
-                    (&tmp[up * w..(up + 1) * w], &tmp[dn * w..(dn + 1) * w])
-                })
-                .collect();
-            symmetric_fir(out, side, &taps);
-            if let Some(diffp) = diffp {
-                // SAFETY: as for dst.
-                let d = unsafe { std::slice::from_raw_parts_mut(diffp.at(y * w), w) };
-                for ((d, &a), &s) in d.iter_mut().zip(out.iter()).zip(src.row(y)) {
-                    *d = a - s;
+    if !low_memory {
+        let mut tmp = pool.take(w * h);
+        let bands = h.div_ceil(BAND);
+        let tp = SharedMut(tmp.as_mut_ptr());
+        for_each_unit(bands, |b| {
+            let mut padded = vec![0f32; w + 2 * r];
+            for y in b * BAND..((b + 1) * BAND).min(h) {
+                // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
+                let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
+                row_pass(y, &mut padded, out);
+            }
+        });
+        let tmp_ref = &tmp;
+        for_each_unit(bands, |b| {
+            for y in b * BAND..((b + 1) * BAND).min(h) {
+                // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+                let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+                column_pass(y, tmp_ref, 0, out);
+            }
+        });
+        pool.give(tmp);
+    } else {
+        for_each_unit(h.div_ceil(BAND_LOW_MEMORY), |b| {
+            let (y0, y1) = (b * BAND_LOW_MEMORY, ((b + 1) * BAND_LOW_MEMORY).min(h));
+            // The row-pass rows this band's column pass reads (reflected indices included).
+            let (mut lo, mut hi) = (usize::MAX, 0);
+            for y in y0..y1 {
+                for j in 0..=r {
+                    for t in [reflect101(y as isize - j as isize, h), reflect101(y as isize + j as isize, h)] {
+                        lo = lo.min(t);
+                        hi = hi.max(t + 1);
+                    }
                 }
             }
-        }
-    });
-    pool.give(tmp);
+            let mut band = vec![0f32; (hi - lo) * w];
+            let mut padded = vec![0f32; w + 2 * r];
+            for (t, out) in (lo..hi).zip(band.chunks_exact_mut(w)) {
+                row_pass(t, &mut padded, out);
+            }
+            for y in y0..y1 {
+                // SAFETY: band b writes rows y0..y1 of dst only.
+                let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+                column_pass(y, &band, lo, out);
+            }
+        });
+    }
     GrayImage { width: w, height: h, pixels: dst }
 }
 
@@ -312,5 +342,52 @@ crate::core::simd::multiversion! {
             let (bh, bl) = (max(max(h0[x], h1[x]), h2[x]), min(min(l0[x], l1[x]), l2[x]));
             pass[x] = (v[x] >= bh) | (v[x] <= bl);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn texture(w: usize, h: usize) -> GrayImage {
+        let mut state = 0x9e37_79b9_u32;
+        let pixels = (0..w * h)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (state % 256) as f32
+            })
+            .collect();
+        GrayImage { width: w, height: h, pixels }
+    }
+
+    /// The banded layout (no full-size intermediate) gives the one-pass layout's planes bit for
+    /// bit, including heights shorter than the kernel (reflected rows) and partial bands.
+    #[test]
+    fn low_memory_blur_equals_full_intermediate_blur() {
+        for (w, h) in [(300, 257), (40, 3), (17, 1), (5, 130)] {
+            let img = texture(w, h);
+            for sigma in [1.2489995996796799, 3.0941, 0.7] {
+                let mut pool = BufferPool::default();
+                let full = blur_with_layout(&img, sigma, &mut pool, false);
+                let banded = blur_with_layout(&img, sigma, &mut pool, true);
+                let bits = |g: &GrayImage| g.pixels.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&full), bits(&banded), "{w}×{h}, σ {sigma}");
+                assert_ne!(bits(&full), bits(&img), "{w}×{h}, σ {sigma}: not blurred");
+            }
+        }
+    }
+
+    /// A reused buffer much larger than asked for is shrunk, so it does not keep unused memory.
+    #[test]
+    fn pool_shrinks_oversized_buffers() {
+        let mut pool = BufferPool::default();
+        pool.give(vec![1.0; 4000]);
+        let v = pool.take(1000);
+        assert_eq!(v.len(), 1000);
+        assert!(v.capacity() < 2000, "capacity {}", v.capacity());
+        pool.give(v);
+        assert_eq!(pool.take(900).capacity(), 1000, "a buffer less than twice as large is reused as is");
     }
 }

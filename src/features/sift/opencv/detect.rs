@@ -8,7 +8,7 @@ use super::orient::orientations;
 use super::{round_f32, Candidate, CvKeypoint, Pyramid, SampleScratch, N_LAYERS, SIGMA};
 use crate::core::image::GrayImage;
 use crate::core::parallel::for_each_unit;
-use crate::features::sift::pyramid::{block_extremes, screen_row};
+use crate::features::sift::pyramid::{block_extremes_rows, screen_row};
 
 const IMG_BORDER: usize = 5;
 const MAX_INTERP_STEPS: usize = 5;
@@ -18,7 +18,7 @@ const EDGE_THRESHOLD: f32 = -10000.0;
 /// Step 4 for the extremum at (layer, r, c) of octave `o`; returns the keypoint (octave
 /// coordinates ×2^o, before the halving) and the final integer (layer, r, c).
 fn adjust_local_extremum(
-    dog: &[GrayImage],
+    dog: Dog,
     o: usize,
     mut layer: usize,
     mut r: usize,
@@ -30,9 +30,9 @@ fn adjust_local_extremum(
     let cross_deriv_scale = img_scale * 0.25;
     let (mut xi, mut xr, mut xc) = (0f32, 0f32, 0f32);
     let mut i = 0;
-    let (w, h) = (dog[layer].width, dog[layer].height);
+    let (w, h) = (dog.width(), dog.height());
     while i < MAX_INTERP_STEPS {
-        let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+        let (img, prev, next) = (dog.layer(layer), dog.layer(layer - 1), dog.layer(layer + 1));
         let d = [
             (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
             (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
@@ -78,7 +78,7 @@ fn adjust_local_extremum(
     if i >= MAX_INTERP_STEPS {
         return None;
     }
-    let (img, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+    let (img, prev, next) = (dog.layer(layer), dog.layer(layer - 1), dog.layer(layer + 1));
     let d = [
         (img.at(c + 1, r) - img.at(c - 1, r)) * deriv_scale,
         (img.at(c, r + 1) - img.at(c, r - 1)) * deriv_scale,
@@ -131,49 +131,93 @@ fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> [f32; 3] {
     ]
 }
 
-/// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response
-/// descending, octave descending; the angle is not known yet).
-pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
-    // Work units: (octave, band of 32 rows), all layers.
-    const ROWS: usize = 32;
-    let mut units = Vec::new();
-    for (o, dog) in pyr.dog.iter().enumerate() {
-        let h = dog[0].height;
-        if h <= 2 * IMG_BORDER || dog[0].width <= 2 * IMG_BORDER {
-            continue;
-        }
-        let mut r = IMG_BORDER;
-        while r < h - IMG_BORDER {
-            units.push((o, r, (r + ROWS).min(h - IMG_BORDER)));
-            r += ROWS;
-        }
+/// DoG layer `D_i = G_{i+1} − G_i` of one octave, evaluated where it is read: the same f32
+/// subtraction a stored layer would hold, so every value is bit-identical to it.
+#[derive(Clone, Copy)]
+struct DogLayer<'a> {
+    lower: &'a GrayImage,
+    upper: &'a GrayImage,
+}
+
+impl DogLayer<'_> {
+    #[inline]
+    fn at(&self, x: usize, y: usize) -> f32 {
+        self.upper.at(x, y) - self.lower.at(x, y)
     }
+}
+
+/// The `L + 2` DoG layers of an octave, from its `L + 3` Gaussian images.
+#[derive(Clone, Copy)]
+struct Dog<'a>(&'a [GrayImage]);
+
+impl<'a> Dog<'a> {
+    #[inline]
+    fn layer(&self, i: usize) -> DogLayer<'a> {
+        DogLayer { lower: &self.0[i], upper: &self.0[i + 1] }
+    }
+    fn width(&self) -> usize {
+        self.0[0].width
+    }
+    fn height(&self) -> usize {
+        self.0[0].height
+    }
+}
+
+/// Steps 3–4 on octave `o`, given its Gaussian images `G_0..=G_{L+2}`: every refined extremum, in
+/// the order of the rows they were found in. The scan holds rows `r − 1..=r + 1` of every DoG
+/// layer, computed as it goes.
+pub(super) fn detect_octave(gauss: &[GrayImage], o: usize) -> Vec<Candidate> {
+    debug_assert_eq!(gauss.len(), N_LAYERS + 3);
+    let dog = Dog(gauss);
+    let (w, h) = (dog.width(), dog.height());
+    if h <= 2 * IMG_BORDER || w <= 2 * IMG_BORDER {
+        return Vec::new();
+    }
+    // Work units: bands of 32 rows, all layers.
+    const ROWS: usize = 32;
+    let units: Vec<(usize, usize)> =
+        (IMG_BORDER..h - IMG_BORDER).step_by(ROWS).map(|r| (r, (r + ROWS).min(h - IMG_BORDER))).collect();
+    const PLANES: usize = N_LAYERS + 2;
     let slots: Vec<Mutex<Vec<Candidate>>> = units.iter().map(|_| Mutex::new(Vec::new())).collect();
     for_each_unit(units.len(), |u| {
-        let (o, r0, r1) = units[u];
-        let dog = &pyr.dog[o];
-        let w = dog[0].width;
+        let (r0, r1) = units[u];
         let mut out = Vec::new();
+        // rows[y % 3][p]: row y of DoG layer p, for y in r − 1..=r + 1.
+        let mut rows = vec![vec![vec![0f32; w]; PLANES]; 3];
+        // Row y of every DoG layer.
+        let dog_rows = |y: usize, dst: &mut [Vec<f32>]| {
+            for (p, d) in dst.iter_mut().enumerate() {
+                for ((d, &a), &s) in d.iter_mut().zip(gauss[p + 1].row(y)).zip(gauss[p].row(y)) {
+                    *d = a - s;
+                }
+            }
+        };
+        for y in r0 - 1..r0 + 1 {
+            dog_rows(y, &mut rows[y % 3]);
+        }
         // Per DoG layer, the max / min of the 3×3 block around each pixel of the current row.
-        let mut hi = vec![vec![0f32; w]; N_LAYERS + 2];
-        let mut lo = vec![vec![0f32; w]; N_LAYERS + 2];
+        let mut hi = vec![vec![0f32; w]; PLANES];
+        let mut lo = vec![vec![0f32; w]; PLANES];
         let mut pass = vec![false; w];
         let mut col = vec![0f32; 2 * w];
         for r in r0..r1 {
-            for (p, plane) in dog.iter().enumerate() {
-                block_extremes(plane, r, &mut col, &mut hi[p], &mut lo[p]);
+            dog_rows(r + 1, &mut rows[(r + 1) % 3]);
+            let (above, at, below) = (&rows[(r - 1) % 3], &rows[r % 3], &rows[(r + 1) % 3]);
+            for p in 0..PLANES {
+                block_extremes_rows([&above[p], &at[p], &below[p]], &mut col, &mut hi[p], &mut lo[p]);
             }
             for layer in 1..=N_LAYERS {
                 // Screen with the 3×3×3 max / min including the centre (branch-free, vectorised):
                 // `v ≥` all 26 neighbours implies that `v` is the block's max (`≤` all: its min).
                 // Only the few voxels that pass get the exact test, so the candidates are unchanged.
-                let row = dog[layer].row(r);
+                let row = &at[layer][..];
                 let his = [&hi[layer - 1][..], &hi[layer][..], &hi[layer + 1][..]];
                 let los = [&lo[layer - 1][..], &lo[layer][..], &lo[layer + 1][..]];
                 screen_row(row, his, los, IMG_BORDER, w - IMG_BORDER, &mut pass);
-                let (cur, prev, next) = (&dog[layer], &dog[layer - 1], &dog[layer + 1]);
+                let block = |p: usize| [&above[p][..], &at[p][..], &below[p][..]];
+                let (cur, prev, next) = (block(layer), block(layer - 1), block(layer + 1));
                 for c in IMG_BORDER..w - IMG_BORDER {
-                    if !pass[c] || !is_extremum(row[c], c, r, cur, prev, next) {
+                    if !pass[c] || !is_extremum(row[c], c, cur, prev, next) {
                         continue;
                     }
                     if let Some((kp, l1, r1_, c1)) = adjust_local_extremum(dog, o, layer, r, c) {
@@ -184,15 +228,21 @@ pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
         }
         *slots[u].lock().unwrap() = out;
     });
-    let mut cands: Vec<Candidate> = slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect();
-    // Candidates all have angle 0, so this is step 6's order without the angle key.
-    cands.sort_by(|a, b| opencv_order(&a.kp, &b.kp));
-    cands
+    slots.into_iter().flat_map(|s| s.into_inner().unwrap()).collect()
+}
+
+/// Steps 3–4: every refined extremum, sorted as step 6 sorts (x, y, size descending, response
+/// descending, octave descending; the angle is not known yet). [`build_pyramid`] finds them, one
+/// octave at a time.
+///
+/// [`build_pyramid`]: super::build_pyramid
+pub fn detect_candidates(pyr: &Pyramid) -> Vec<Candidate> {
+    pyr.candidates.clone()
 }
 
 /// Step 6's sort (OpenCV's `KeypointGreater`): x, y, size descending, angle, response descending,
 /// octave descending.
-fn opencv_order(a: &CvKeypoint, b: &CvKeypoint) -> std::cmp::Ordering {
+pub(super) fn opencv_order(a: &CvKeypoint, b: &CvKeypoint) -> std::cmp::Ordering {
     a.pt[0]
         .total_cmp(&b.pt[0])
         .then(a.pt[1].total_cmp(&b.pt[1]))
@@ -211,7 +261,7 @@ fn halve(mut k: CvKeypoint) -> CvKeypoint {
 
 /// Steps 3–6: the keypoints of the pyramid, in OpenCV's final order.
 pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
-    let cands = detect_candidates(pyr);
+    let cands = &pyr.candidates;
     const CHUNK: usize = 256;
     let slots: Vec<Mutex<Vec<CvKeypoint>>> = (0..cands.len().div_ceil(CHUNK)).map(|_| Mutex::new(Vec::new())).collect();
     for_each_unit(slots.len(), |u| {
@@ -245,7 +295,7 @@ pub fn detect(pyr: &Pyramid) -> Vec<CvKeypoint> {
 /// every candidate has a peak (almost all do); the real pass then only looks them up, computing the
 /// few it still needs — the result depends only on the candidates, not on the threads.
 pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::core::error::Result<Vec<CvKeypoint>> {
-    let cands = detect_candidates(pyr);
+    let cands = &pyr.candidates;
     let pts: Vec<[f32; 2]> = cands.iter().map(|c| halve(c.kp).pt).collect();
     let resp: Vec<f32> = cands.iter().map(|c| c.kp.response).collect();
     // The smallest angle of each candidate's peaks (None: no peak), once known.
@@ -277,22 +327,21 @@ pub fn detect_nms(pyr: &Pyramid, radius: f32, limit: usize) -> crate::core::erro
     Ok(keep.into_iter().map(|i| halve(CvKeypoint { angle: angle_of[i].flatten().unwrap(), ..cands[i].kp })).collect())
 }
 
-/// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first).
+/// `v > 0` and `v ≥` its 26 neighbours, or `v < 0` and `v ≤` them (in-layer neighbours first);
+/// `cur`, `prev`, `next`: rows `r − 1, r, r + 1` of the layer and of the layers below and above.
 #[inline]
-fn is_extremum(v: f32, c: usize, r: usize, cur: &GrayImage, prev: &GrayImage, next: &GrayImage) -> bool {
-    let w = cur.width;
-    let idx = r * w + c;
-    let offs = [idx - w - 1, idx - w, idx - w + 1, idx - 1, idx + 1, idx + w - 1, idx + w, idx + w + 1];
+fn is_extremum(v: f32, c: usize, cur: [&[f32]; 3], prev: [&[f32]; 3], next: [&[f32]; 3]) -> bool {
+    let offs = [(0, c - 1), (0, c), (0, c + 1), (1, c - 1), (1, c + 1), (2, c - 1), (2, c), (2, c + 1)];
     if v > 0.0 {
-        offs.iter().all(|&i| v >= cur.pixels[i])
-            && v >= prev.pixels[idx]
-            && v >= next.pixels[idx]
-            && offs.iter().all(|&i| v >= prev.pixels[i] && v >= next.pixels[i])
+        offs.iter().all(|&(y, x)| v >= cur[y][x])
+            && v >= prev[1][c]
+            && v >= next[1][c]
+            && offs.iter().all(|&(y, x)| v >= prev[y][x] && v >= next[y][x])
     } else if v < 0.0 {
-        offs.iter().all(|&i| v <= cur.pixels[i])
-            && v <= prev.pixels[idx]
-            && v <= next.pixels[idx]
-            && offs.iter().all(|&i| v <= prev.pixels[i] && v <= next.pixels[i])
+        offs.iter().all(|&(y, x)| v <= cur[y][x])
+            && v <= prev[1][c]
+            && v <= next[1][c]
+            && offs.iter().all(|&(y, x)| v <= prev[y][x] && v <= next[y][x])
     } else {
         false
     }

@@ -38,10 +38,11 @@
 //! exact pixel-centre geometry — reproduced as is). Angles are degrees, OpenCV's clockwise-positive
 //! convention in y-down images.
 //!
-//! **Modules**: steps 1–2 here ([`build_pyramid`]), with what the later steps share (the
-//! keypoint, `fastAtan2`, the sample-row buffers); steps 3–4 and 6 in [`mod@detect`] (extrema,
-//! refinement, OpenCV's order and duplicate removal, and the NMS that defers orientations);
-//! step 5 in [`orient`]; step 7 in [`mod@describe`]. The functions the pipeline calls are
+//! **Modules**: steps 1–2 here ([`build_pyramid`], which runs steps 3–4 on each octave as soon
+//! as it is built, so that the Gaussians only the DoG needs can be freed), with what the later
+//! steps share (the keypoint, `fastAtan2`, the sample-row buffers); steps 3–4 and 6 in
+//! [`mod@detect`] (extrema, refinement, OpenCV's order and duplicate removal, and the NMS that
+//! defers orientations); step 5 in [`orient`]; step 7 in [`mod@describe`]. The functions the pipeline calls are
 //! re-exported here.
 
 pub mod describe;
@@ -52,9 +53,7 @@ pub use describe::{describe, describe_all, DESCRIPTOR_DIM};
 pub use detect::{detect, detect_candidates, detect_nms};
 pub use orient::orientations;
 
-use super::pyramid::{
-    cv_round, downsample_nearest_half, gaussian_blur, gaussian_blur_and_difference, upsample2_linear, BufferPool,
-};
+use super::pyramid::{cv_round, downsample_nearest_half, gaussian_blur_pooled, upsample2_linear, BufferPool};
 use crate::core::image::GrayImage;
 
 /// A refined extremum before orientation assignment (steps 3–4): the keypoint with `angle` unset
@@ -90,13 +89,20 @@ pub struct CvKeypoint {
     packed_octave: i32,
 }
 
-/// The scale space: per octave the Gaussian images the keypoints live on and the DoG layers.
+/// The scale space as the later steps need it, and the refined extrema found in it.
+///
+/// Only the Gaussian images orientation and descriptor read are kept: [`build_pyramid`] detects
+/// each octave's extrema while its six Gaussians exist and then frees the three that only fed
+/// the DoG, and no DoG layer is ever stored (its values are differences of two Gaussians, taken
+/// where they are read). For a 12-megapixel photo a doubled octave-0 plane is 192 MB, so this
+/// bounds the extraction by six octave-0 planes at once instead of the eight OpenCV's layout
+/// (`L + 3` Gaussians, `L + 2` DoGs per octave) would keep for every octave.
 pub struct Pyramid {
     /// `gauss[o][i]` is Gaussian image `i + 1` of octave `o`, `i in 0..L`: the layers `1..=L` that
-    /// orientation and descriptor read (images `0`, `L + 1` and `L + 2` only feed the DoG).
+    /// orientation and descriptor read.
     gauss: Vec<Vec<GrayImage>>,
-    /// `dog[o][i] = G_{i+1} − G_i`, `i in 0..L+2`.
-    pub dog: Vec<Vec<GrayImage>>,
+    /// Steps 3–4: every refined extremum, sorted as step 6 sorts (see [`detect_candidates`]).
+    pub(crate) candidates: Vec<Candidate>,
 }
 
 impl Pyramid {
@@ -107,13 +113,18 @@ impl Pyramid {
     }
 }
 
-/// Builds OpenCV's Gaussian and DoG pyramids from an 8-bit-valued grey image (row-major
-/// `(h, w)`, values 0..255 as f32). `w, h ≥ 1`.
+/// Builds OpenCV's Gaussian pyramid from an 8-bit-valued grey image (row-major `(h, w)`, values
+/// 0..255 as f32), `w, h ≥ 1`, and finds and refines the DoG extrema of each octave (steps 3–4,
+/// [`detect::detect_octave`]) as soon as the octave is complete.
 pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
     let src = GrayImage { width: w, height: h, pixels: pixels.to_vec() };
     let dbl = upsample2_linear(&src);
+    drop(src);
     let sig_diff = (SIGMA * SIGMA - INIT_SIGMA * INIT_SIGMA * 4.0).max(0.01).sqrt();
-    let base = gaussian_blur(&dbl, sig_diff as f64);
+    let mut pool = BufferPool::default();
+    let base = gaussian_blur_pooled(&dbl, sig_diff as f64, &mut pool);
+    // The upsampled image is a full octave-0 plane: not handed to the pool, where it would stay
+    // resident through octave 0 (the pool has enough octave-0 buffers from here on).
     drop(dbl);
     let n_oct = (cv_round((base.width.min(base.height) as f64).ln() / 2f64.ln() - 2.0) + 1).max(1) as usize;
     let sigma = SIGMA as f64;
@@ -124,9 +135,8 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
         let total = prev * k;
         *s = (total * total - prev * prev).sqrt();
     }
-    let mut pool = BufferPool::default();
     let mut gauss: Vec<Vec<GrayImage>> = Vec::with_capacity(n_oct);
-    let mut dog: Vec<Vec<GrayImage>> = Vec::with_capacity(n_oct);
+    let mut candidates = Vec::new();
     let mut first = Some(base);
     for o in 0..n_oct {
         let start = if o == 0 {
@@ -138,25 +148,29 @@ pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
             }
             downsample_nearest_half(prev)
         };
+        // G_0..G_{L+2}, each blurred from the previous one.
+        let mut octave = Vec::with_capacity(N_LAYERS + 3);
+        octave.push(start);
+        for s in &sig[1..] {
+            let next = gaussian_blur_pooled(octave.last().unwrap(), *s, &mut pool);
+            octave.push(next);
+        }
+        candidates.extend(detect::detect_octave(&octave, o));
+        // Keep G_1..G_L; G_0 and G_{L+1}, G_{L+2} only fed the DoG.
         let mut kept = Vec::with_capacity(N_LAYERS);
-        let mut diffs = Vec::with_capacity(N_LAYERS + 2);
-        let mut current = start;
-        for (i, s) in sig.iter().enumerate().skip(1) {
-            // G_i from G_{i−1}, and D_{i−1} = G_i − G_{i−1} with it.
-            let (next, d) = gaussian_blur_and_difference(&current, *s, &mut pool);
-            diffs.push(d);
-            let done = std::mem::replace(&mut current, next);
-            if (1..=N_LAYERS).contains(&(i - 1)) {
-                kept.push(done);
+        for (i, g) in octave.into_iter().enumerate() {
+            if (1..=N_LAYERS).contains(&i) {
+                kept.push(g);
             } else {
-                pool.give(done.pixels);
+                pool.give(g.pixels);
             }
         }
-        pool.give(current.pixels);
         gauss.push(kept);
-        dog.push(diffs);
     }
-    Pyramid { gauss, dog }
+    // Candidates all have angle 0, so this is step 6's order without the angle key (a stable
+    // sort of the octaves' candidates in octave order: the order does not depend on threads).
+    candidates.sort_by(|a, b| detect::opencv_order(&a.kp, &b.kp));
+    Pyramid { gauss, candidates }
 }
 
 /// OpenCV's `fastAtan2(y, x)` in degrees, `[0, 360]`. Written with selects instead of branches so
