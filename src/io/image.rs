@@ -30,17 +30,25 @@ fn err(source: &str, message: impl Into<String>) -> Error {
     Error::Io { path: source.into(), message: message.into() }
 }
 
-/// Decodes `bytes` (the contents of `source`) to OpenCV's 8-bit grey levels (see the module docs).
-pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result<GrayImage> {
+/// The `(width, height)` in the header of the encoded image `bytes` (the contents of `source`),
+/// with the checks [`decode_gray_opencv`] makes before decoding (empty, unrecognised or truncated
+/// files are errors), without decoding the pixels.
+pub fn dimensions(bytes: &[u8], source: &str) -> Result<(usize, usize)> {
+    let (w, h) = header(bytes, source)?;
+    Ok((w as usize, h as usize))
+}
+
+fn reader<'a>(bytes: &'a [u8], source: &str) -> Result<ImageReader<Cursor<&'a [u8]>>> {
+    ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io_with_source(source, format!("cannot read image: {e}"), e))
+}
+
+fn header(bytes: &[u8], source: &str) -> Result<(u32, u32)> {
     if bytes.is_empty() {
         return Err(err(source, "empty file, expected a PNG, JPEG, PNM or TIFF image"));
     }
-    let reader = || {
-        ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| Error::io_with_source(source, format!("cannot read image: {e}"), e))
-    };
-    let r = reader()?;
+    let r = reader(bytes, source)?;
     if r.format().is_none() {
         return Err(err(source, "unrecognised image format, expected PNG, JPEG, PNM or TIFF"));
     }
@@ -48,32 +56,34 @@ pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result
         check_jpeg_complete(bytes, source)?;
     }
     let format = r.format();
-    let check_size = |w: u32, h: u32| {
-        let pixels = w as u64 * h as u64;
-        if pixels == 0 {
-            // Extraction needs 2×2 (OpenGlue divides by W − 1 and H − 1); a 1×1 image may still be resized.
-            return Err(err(source, format!("image is {w}×{h} pixels, expected at least 2×2")));
-        }
-        if pixels > max_pixels {
-            return Err(err(
-                source,
-                format!("image is {w}×{h} = {pixels} pixels, more than the limit of {max_pixels} (see --max-pixels)"),
-            ));
-        }
-        Ok(pixels)
-    };
     // The PNG decoder sizes its row buffers while it reads the header, so a 2147483647×1 header
     // would fail on the decoder's memory limit before the pixel limit could be checked; IHDR sits
-    // at a fixed place, so it is read here first.
-    if let Some((w, h)) = png_dimensions(bytes) {
-        check_size(w, h)?;
+    // at a fixed place, so it is read here.
+    if let Some(wh) = png_dimensions(bytes) {
+        return Ok(wh);
     }
-    let (w, h) = r.into_dimensions().map_err(|e| {
+    r.into_dimensions().map_err(|e| {
         let m = format!("cannot read the image header: {}", describe_image_error(&e, format));
         Error::io_with_source(source, m, e)
-    })?;
-    let pixels = check_size(w, h)?;
-    let mut r = reader()?;
+    })
+}
+
+/// Decodes `bytes` (the contents of `source`) to OpenCV's 8-bit grey levels (see the module docs).
+pub fn decode_gray_opencv(bytes: &[u8], source: &str, max_pixels: u64) -> Result<GrayImage> {
+    let (w, h) = header(bytes, source)?;
+    let pixels = w as u64 * h as u64;
+    if pixels == 0 {
+        // Extraction needs 2×2 (OpenGlue divides by W − 1 and H − 1); a 1×1 image may still be resized.
+        return Err(err(source, format!("image is {w}×{h} pixels, expected at least 2×2")));
+    }
+    if pixels > max_pixels {
+        return Err(err(
+            source,
+            format!("image is {w}×{h} = {pixels} pixels, more than the limit of {max_pixels} (see --max-pixels)"),
+        ));
+    }
+    let mut r = reader(bytes, source)?;
+    let format = r.format();
     let mut limits = image::Limits::default();
     limits.max_alloc = Some((pixels * 16).max(1 << 20));
     r.limits(limits);

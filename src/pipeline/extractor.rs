@@ -187,6 +187,13 @@ impl Extractor {
         crate::io::image::decode_gray_opencv(bytes, source, self.settings.max_pixels)
     }
 
+    /// How many pixels [`Extractor::extract`] processes for an image of `width × height`: the
+    /// resize target when one is set. Extraction's peak memory grows linearly with it (docs/benchmarks.md, "Peak memory").
+    pub fn extraction_pixels(&self, width: usize, height: usize) -> u64 {
+        let (w, h) = self.settings.resize.unwrap_or((width, height));
+        w as u64 * h as u64
+    }
+
     /// [`Extractor::decode`], then [`Extractor::extract`] without rotation.
     #[cfg(feature = "images")]
     pub fn extract_encoded(&self, bytes: &[u8], source: &str) -> Result<ImageFeatures> {

@@ -17,7 +17,19 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use openglue::Error;
+use openglue::{Error, Extractor, GrayImage};
+
+/// Images that extract more pixels than this are extracted one at a time, not alongside another
+/// image: a sift-opencv extraction peaks at about 100 bytes per pixel (six planes of the doubled
+/// image; docs/benchmarks.md, "Peak memory"), so two 12-megapixel photos at once would need twice
+/// the 1.2 GB of one. Below it, the two extractions of a pair run in parallel (the 960×720 pair
+/// take ~20% less wall time that way, docs/benchmarks.md) and need at most ~0.8 GB together.
+pub const PARALLEL_EXTRACTION_MAX_PIXELS: u64 = 4_000_000;
+
+/// Whether extracting `image` with `extractor` should wait for other extractions to finish.
+pub fn extract_alone(extractor: &Extractor, image: &GrayImage) -> bool {
+    extractor.extraction_pixels(image.width, image.height) > PARALLEL_EXTRACTION_MAX_PIXELS
+}
 
 /// What an input is, for its size limit and its error message.
 #[derive(Clone, Copy, Debug)]

@@ -7,7 +7,8 @@
 //!     [--match-threshold 0.2] --output M.json [--viz M.png]
 //! ```
 //!
-//! Decode both images, extract features from both (in parallel under the `parallel` feature), run
+//! Decode both images, extract features from both (in parallel under the `parallel` feature, one
+//! after the other when one has more than `PARALLEL_EXTRACTION_MAX_PIXELS` pixels), run
 //! the matcher (the embedded default model without `--weights`), fit the geometry with MAGSAC++
 //! (PROSAC-ordered by match confidence) on the matched keypoints in original-image pixels, write
 //! the library's `PairResult` as JSON and optionally the visualisation. Images without keypoints, or without
@@ -21,7 +22,7 @@ use openglue::pipeline::{parse_intrinsics, GeometrySettings};
 use openglue::Error;
 
 use crate::args::{geometry_parser, join, Geometry, PipelineArgs};
-use crate::common::{image_input, read, Outputs};
+use crate::common::{extract_alone, image_input, read, Outputs};
 use crate::viz;
 
 #[derive(Args)]
@@ -99,7 +100,13 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
         (r, t.elapsed().as_secs_f64())
     };
     let t = Instant::now();
-    let ((f0, e0), (f1, e1)) = join(|| timed(g0, &s0), || timed(g1, &s1));
+    // Large images one after the other: the pair's peak memory is then one extraction's.
+    let ((f0, e0), (f1, e1)) = if extract_alone(&extractor, &g0) || extract_alone(&extractor, &g1) {
+        let first = timed(g0, &s0);
+        (first, timed(g1, &s1))
+    } else {
+        join(|| timed(g0, &s0), || timed(g1, &s1))
+    };
     let extract_wall = t.elapsed().as_secs_f64();
     let (f0, f1) = (f0?, f1?);
 

@@ -43,7 +43,7 @@ use openglue::{Error, ModelKind};
 use serde::Serialize;
 
 use crate::args::{geometry_parser, par_map, Geometry, PipelineArgs};
-use crate::common::{image_input, read, write_one, Outputs, FEATURES, TEXT};
+use crate::common::{image_input, read, write_one, Outputs, FEATURES, PARALLEL_EXTRACTION_MAX_PIXELS, TEXT};
 use crate::match_cmd::geometry_settings;
 use crate::progress::Progress;
 
@@ -134,14 +134,17 @@ fn file_stamp(path: &Path) -> (u64, u128) {
 }
 
 /// Loads the features of one image from the cache, or extracts and caches them. `inputs` (the
-/// pairs file, the weights) are never overwritten by a cache entry.
+/// pairs file, the weights) are never overwritten by a cache entry. With `defer_large`, an image
+/// that must be extracted alone (`extract_alone`) is left for later: `Ok(None)`, decided from its
+/// header before decoding.
 fn features_for(
     key: &ImageKey,
     image_dir: &Path,
     cache_dir: &Path,
     extractor: &Extractor,
     inputs: &[&Path],
-) -> Result<Loaded, Error> {
+    defer_large: bool,
+) -> Result<Option<Loaded>, Error> {
     let t = Instant::now();
     let path = image_dir.join(&key.0);
     let source = path.display().to_string();
@@ -167,10 +170,16 @@ fn features_for(
             Some(ImageFeatures { features, original_size, rotation: key.1 })
         })();
         if let Some(f) = hit {
-            return Ok(Loaded { features: Arc::new(f), from_cache: true, seconds: t.elapsed().as_secs_f64() });
+            return Ok(Some(Loaded { features: Arc::new(f), from_cache: true, seconds: t.elapsed().as_secs_f64() }));
         }
     }
     let bytes = read(&path, image_input(extractor.settings().max_pixels))?;
+    if defer_large {
+        let (w, h) = openglue::io::image::dimensions(&bytes, &source)?;
+        if extractor.extraction_pixels(w, h) > PARALLEL_EXTRACTION_MAX_PIXELS {
+            return Ok(None);
+        }
+    }
     let img = extractor.decode(&bytes, &source)?;
     let f = extractor.extract(img, &source, key.1)?;
     let meta = serde_json::json!({
@@ -184,7 +193,7 @@ fn features_for(
     let mut never = inputs.to_vec();
     never.push(&path);
     write_one(&never, "--cache", &cache_path, &f.features.to_safetensors(Some(m))?)?;
-    Ok(Loaded { features: Arc::new(f), from_cache: false, seconds: t.elapsed().as_secs_f64() })
+    Ok(Some(Loaded { features: Arc::new(f), from_cache: false, seconds: t.elapsed().as_secs_f64() }))
 }
 
 fn check_in_range(r: &PairResult) -> bool {
@@ -289,11 +298,33 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     keys.sort();
     keys.dedup();
     let bar = Progress::new("features", keys.len());
-    let loaded = par_map(&keys, |k| {
-        let r = features_for(k, &a.image_dir, &cache_dir, &extractor, &inputs);
-        bar.inc();
+    let fetch =
+        |k: &ImageKey, defer_large: bool| features_for(k, &a.image_dir, &cache_dir, &extractor, &inputs, defer_large);
+    let first = par_map(&keys, |k| {
+        let r = fetch(k, true);
+        if !matches!(r, Ok(None)) {
+            bar.inc();
+        }
         r
     });
+    // Then the large images, one at a time (each extraction is parallel inside), so that the
+    // peak memory is one large extraction's, not one per thread.
+    let loaded: Vec<Result<Loaded, Error>> = keys
+        .iter()
+        .zip(first)
+        .map(|(k, r)| {
+            let r = match r {
+                Ok(None) => {
+                    let r = fetch(k, false);
+                    bar.inc();
+                    r
+                }
+                done => done,
+            };
+            // Without deferral every image is loaded or an error.
+            r.and_then(|l| l.ok_or_else(|| Error::invalid("features", "an image was deferred twice")))
+        })
+        .collect();
     bar.finish();
     let (mut extracted, mut from_cache, mut images_failed) = (0, 0, 0);
     for l in &loaded {
