@@ -77,7 +77,7 @@ const BAND: usize = 64;
 /// smaller planes, whose intermediate is cheap to hold, keep the one-pass layout. 2²⁴ pixels is
 /// the doubled octave-0 plane of a 4-megapixel photo (64 MB per plane).
 pub const LOW_MEMORY_PLANE_PIXELS: usize = 1 << 24;
-const BAND_LOW_MEMORY: usize = 128;
+pub(crate) const BAND_LOW_MEMORY: usize = 128;
 
 /// Reusable f32 buffers. A pyramid of a 960×720 photo touches well over 100 MB; memory fresh from
 /// the allocator page-faults on first touch (measured: ~20% of the single-thread extraction time

@@ -48,6 +48,7 @@ use crate::core::parallel::{for_each_unit, SharedMut};
 #[cfg(target_arch = "x86_64")]
 use crate::core::simd::{self, Level};
 pub use crate::features::sift::pyramid::reflect101;
+use crate::features::sift::pyramid::{BAND_LOW_MEMORY, LOW_MEMORY_PLANE_PIXELS};
 
 /// Levels per octave over which the blur doubles (`n_levels`).
 pub const N_LEVELS: usize = 3;
@@ -181,53 +182,84 @@ unsafe fn bilinear_row_x86(
 const BAND: usize = 64;
 
 /// Separable blur with reflect border: horizontal kernel `kx`, then vertical `ky` (odd lengths).
+/// Planes of at least [`LOW_MEMORY_PLANE_PIXELS`] run both passes band by band, without a
+/// full-size intermediate (each output pixel gets the same operations either way).
 pub fn blur_separable(src: &GrayImage, kx: &[f32], ky: &[f32]) -> GrayImage {
+    blur_separable_layout(src, kx, ky, src.width * src.height >= LOW_MEMORY_PLANE_PIXELS)
+}
+
+fn blur_separable_layout(src: &GrayImage, kx: &[f32], ky: &[f32], low_memory: bool) -> GrayImage {
     let (w, h) = (src.width, src.height);
-    let bands = h.div_ceil(BAND);
-    // Horizontal pass.
     let rx = kx.len() / 2;
     let xidx: Vec<usize> = (0..w + 2 * rx).map(|i| reflect101(i as isize - rx as isize, w)).collect();
-    let mut tmp = vec![0f32; w * h];
-    let tp = SharedMut(tmp.as_mut_ptr());
-    for_each_unit(bands, |b| {
-        let mut padded = vec![0f32; w + 2 * rx];
-        for y in b * BAND..((b + 1) * BAND).min(h) {
-            let row = src.row(y);
-            for (p, &i) in padded.iter_mut().zip(&xidx) {
-                *p = row[i];
-            }
-            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
-            let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
-            for (o, &p) in out.iter_mut().zip(&padded[..w]) {
-                *o = p * kx[0];
-            }
-            for (t, &kt) in kx.iter().enumerate().skip(1) {
-                fma_accumulate(out, &padded[t..t + w], kt);
+    let horizontal = |y: usize, padded: &mut [f32], out: &mut [f32]| {
+        let row = src.row(y);
+        for (p, &i) in padded.iter_mut().zip(&xidx) {
+            *p = row[i];
+        }
+        for (o, &p) in out.iter_mut().zip(&padded[..w]) {
+            *o = p * kx[0];
+        }
+        for (t, &kt) in kx.iter().enumerate().skip(1) {
+            fma_accumulate(out, &padded[t..t + w], kt);
+        }
+    };
+    let ry = ky.len() / 2;
+    let source_row = |y: usize, t: usize| reflect101(y as isize + t as isize - ry as isize, h);
+    // Output row `y` from the horizontal-pass rows; `tmp` holds them from row `first` on.
+    let vertical = |y: usize, tmp: &[f32], first: usize, out: &mut [f32]| {
+        for (t, &kt) in ky.iter().enumerate() {
+            let sy = source_row(y, t) - first;
+            let r = &tmp[sy * w..(sy + 1) * w];
+            if t == 0 {
+                for (o, &p) in out.iter_mut().zip(r) {
+                    *o = p * kt;
+                }
+            } else {
+                fma_accumulate(out, r, kt);
             }
         }
-    });
-    // Vertical pass.
-    let ry = ky.len() / 2;
+    };
     let mut dst = vec![0f32; w * h];
     let dp = SharedMut(dst.as_mut_ptr());
-    let tmp = &tmp;
-    for_each_unit(bands, |b| {
-        for y in b * BAND..((b + 1) * BAND).min(h) {
-            // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
-            let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
-            for (t, &kt) in ky.iter().enumerate() {
-                let sy = reflect101(y as isize + t as isize - ry as isize, h);
-                let r = &tmp[sy * w..(sy + 1) * w];
-                if t == 0 {
-                    for (o, &p) in out.iter_mut().zip(r) {
-                        *o = p * kt;
-                    }
-                } else {
-                    fma_accumulate(out, r, kt);
-                }
+    if !low_memory {
+        let bands = h.div_ceil(BAND);
+        let mut tmp = vec![0f32; w * h];
+        let tp = SharedMut(tmp.as_mut_ptr());
+        for_each_unit(bands, |b| {
+            let mut padded = vec![0f32; w + 2 * rx];
+            for y in b * BAND..((b + 1) * BAND).min(h) {
+                // SAFETY: band b writes rows b·BAND..(b+1)·BAND of tmp only.
+                let out = unsafe { std::slice::from_raw_parts_mut(tp.at(y * w), w) };
+                horizontal(y, &mut padded, out);
             }
-        }
-    });
+        });
+        let tmp = &tmp;
+        for_each_unit(bands, |b| {
+            for y in b * BAND..((b + 1) * BAND).min(h) {
+                // SAFETY: band b writes rows b·BAND..(b+1)·BAND of dst only.
+                let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+                vertical(y, tmp, 0, out);
+            }
+        });
+    } else {
+        for_each_unit(h.div_ceil(BAND_LOW_MEMORY), |b| {
+            let (y0, y1) = (b * BAND_LOW_MEMORY, ((b + 1) * BAND_LOW_MEMORY).min(h));
+            // The horizontal-pass rows this band's vertical pass reads (reflected ones included).
+            let rows = (y0..y1).flat_map(|y| (0..ky.len()).map(move |t| (y, t))).map(|(y, t)| source_row(y, t));
+            let (lo, hi) = rows.fold((usize::MAX, 0), |(lo, hi), r| (lo.min(r), hi.max(r + 1)));
+            let mut band = vec![0f32; (hi - lo) * w];
+            let mut padded = vec![0f32; w + 2 * rx];
+            for (y, out) in (lo..hi).zip(band.chunks_exact_mut(w)) {
+                horizontal(y, &mut padded, out);
+            }
+            for y in y0..y1 {
+                // SAFETY: band b writes rows y0..y1 of dst only.
+                let out = unsafe { std::slice::from_raw_parts_mut(dp.at(y * w), w) };
+                vertical(y, &band, lo, out);
+            }
+        });
+    }
     GrayImage { width: w, height: h, pixels: dst }
 }
 
@@ -380,32 +412,65 @@ impl ScaleSpace {
         let mut dog = Vec::with_capacity(OCTAVE_LEVELS - 1);
         let mut levels = Vec::new();
         let mut prev = first;
-        let mut seed = None;
         for l in 1..OCTAVE_LEVELS {
             let (sigma, k) = &self.kernels[l];
             let cur = blur_level(&prev, k, *sigma);
-            dog.push(GrayImage {
-                width: cur.width,
-                height: cur.height,
-                pixels: cur.pixels.iter().zip(&prev.pixels).map(|(a, b)| a - b).collect(),
-            });
             if l == N_LEVELS {
-                seed = Some(cur.clone());
+                // The next octave's first level, made now rather than from a copy of this level
+                // kept to the end of the octave.
+                let (h2, w2) = (cur.height / 2, cur.width / 2);
+                if h2.min(w2) > MIN_SIZE {
+                    self.next_first = Some(resize_bilinear(&cur, w2, h2, true));
+                }
             }
             if self.keep_levels {
+                let pixels = cur.pixels.iter().zip(&prev.pixels).map(|(a, b)| a - b).collect();
+                dog.push(GrayImage { width: cur.width, height: cur.height, pixels });
                 levels.push(std::mem::replace(&mut prev, cur));
             } else {
-                prev = cur;
+                // The previous level is needed only for this difference, so the DoG level takes
+                // its buffer (the same f32 subtraction `cur − prev`, one plane less alive).
+                let mut d = std::mem::replace(&mut prev, cur);
+                for (v, &a) in d.pixels.iter_mut().zip(&prev.pixels) {
+                    *v = a - *v;
+                }
+                dog.push(d);
             }
         }
         if self.keep_levels {
             levels.push(prev);
         }
-        let seed = seed.expect("level n_levels exists");
-        let (h2, w2) = (seed.height / 2, seed.width / 2);
-        if h2.min(w2) > MIN_SIZE {
-            self.next_first = Some(resize_bilinear(&seed, w2, h2, true));
-        }
         Some(Octave { levels, dog, to_image })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The banded layout gives the one-pass layout's planes bit for bit, including heights
+    /// shorter than the kernel and partial bands.
+    #[test]
+    fn low_memory_blur_equals_full_intermediate_blur() {
+        let mut state = 0x1234_5678_u32;
+        for (w, h) in [(300, 257), (40, 3), (17, 1), (5, 130)] {
+            let pixels = (0..w * h)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 17;
+                    state ^= state << 5;
+                    (state % 256) as f32 / 255.0
+                })
+                .collect();
+            let img = GrayImage { width: w, height: h, pixels };
+            for (sigma, k) in scale_space_kernels() {
+                let ky = gaussian_kernel_f32(k.len().min(h | 1).max(1), sigma as f32);
+                let full = blur_separable_layout(&img, &k, &ky, false);
+                let banded = blur_separable_layout(&img, &k, &ky, true);
+                let bits = |g: &GrayImage| g.pixels.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&full), bits(&banded), "{w}×{h}, σ {sigma}");
+                assert_ne!(bits(&full), bits(&img), "{w}×{h}, σ {sigma}: not blurred");
+            }
+        }
     }
 }
