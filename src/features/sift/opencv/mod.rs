@@ -115,7 +115,7 @@ impl Pyramid {
 
 /// Builds OpenCV's Gaussian pyramid from an 8-bit-valued grey image (row-major `(h, w)`, values
 /// 0..255 as f32), `w, h ≥ 1`, and finds and refines the DoG extrema of each octave (steps 3–4,
-/// [`detect::detect_octave`]) as soon as the octave is complete.
+/// `detect::detect_octave`) as soon as the octave is complete.
 pub fn build_pyramid(pixels: &[f32], w: usize, h: usize) -> Pyramid {
     let src = GrayImage { width: w, height: h, pixels: pixels.to_vec() };
     let dbl = upsample2_linear(&src);
