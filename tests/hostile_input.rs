@@ -43,8 +43,11 @@ fn features(n: usize, d: usize, seed: u64) -> Features {
     }
 }
 
-fn error_text<T: std::fmt::Debug>(r: openglue::Result<T>) -> String {
-    r.expect_err("hostile input must be refused").to_string()
+fn error_text<T>(r: openglue::Result<T>) -> String {
+    match r {
+        Ok(_) => panic!("hostile input must be refused"),
+        Err(e) => e.to_string(),
+    }
 }
 
 /// A change to a stored config.
@@ -365,4 +368,40 @@ fn image_header_errors_are_plain_and_consistent() {
     corrupt[40] ^= 0xff;
     let e = error_text(decode_gray_opencv(&corrupt, "crc.png", 25_000_000));
     assert!(e.contains("crc.png") && e.contains("corrupt or truncated") && !e.contains(['{', '`']), "{e}");
+}
+
+#[test]
+fn keypoint_counts_beyond_the_matchers_bound_are_refused_before_any_work() {
+    let bytes = small_model_bytes(&small_config());
+    let m = OpenGlue::<f32>::from_bytes(&bytes, "w", &ConfigHints::default()).unwrap();
+    let many = features(40_000, 16, 5);
+    let e = error_text(m.match_features(&many, &features(3, 16, 6)));
+    assert!(e.contains("image 0 has 40000 keypoints") && e.contains("at most 32768"), "{e}");
+    let (a, b) = (features(12_000, 16, 7), features(12_000, 16, 8));
+    let e = error_text(m.match_features(&a, &b));
+    assert!(e.contains("(M+1)·(N+1) ≤ 134217728 (here 144024001)"), "{e}");
+
+    let settings = openglue::ExtractSettings { max_keypoints: 40_000, ..Default::default() };
+    let e = error_text(openglue::Extractor::new(settings));
+    assert!(e.contains("--max-keypoints") && e.contains("40000"), "{e}");
+}
+
+#[test]
+fn all_keypoints_of_a_textured_image_beyond_the_bound_is_an_error() {
+    let (w, h) = (3000, 3000);
+    let mut rng = SplitMix64(11);
+    let pixels = (0..w * h).map(|_| (rng.next_u64() % 256) as f32).collect();
+    let img = openglue::GrayImage { width: w, height: h, pixels };
+    let all = openglue::Extractor::new(openglue::ExtractSettings {
+        max_keypoints: 0,
+        nms_diameter: 0.0,
+        ..Default::default()
+    })
+    .unwrap();
+    let e = error_text(all.extract(img.clone(), "noise.png", 0));
+    assert!(e.contains("noise.png") && e.contains("more than 32768 keypoints"), "{e}");
+    // A bound within the limit keeps the strongest.
+    let some =
+        openglue::Extractor::new(openglue::ExtractSettings { max_keypoints: 500, ..Default::default() }).unwrap();
+    assert_eq!(some.extract(img, "noise.png", 0).unwrap().features.len(), 500);
 }

@@ -30,6 +30,15 @@ use crate::nn::matches::{extract_matches, Matches};
 use crate::nn::sinkhorn::log_optimal_transport;
 use crate::nn::weights::load_weights;
 
+/// The most keypoints the matcher accepts per image. Self-attention costs `N²·D` per layer, so
+/// 32768 keypoints already take minutes.
+pub const MAX_KEYPOINTS_PER_IMAGE: usize = 32_768;
+
+/// The most entries `(M+1)·(N+1)` of the log assignment: 2²⁷, a little more than 11585² (8192 ×
+/// 16384 fits). The matcher's peak memory grows with this product (measured 616 MB at 8192 × 8192
+/// in f32, about 9 bytes per entry), so the limit bounds it to roughly 1.2 GB (2.4 GB in f64).
+pub const MAX_ASSIGNMENT_ENTRIES: usize = 1 << 27;
+
 /// An OpenGlue matcher with its weights, computing in `T`.
 #[derive(Debug, Clone)]
 pub struct OpenGlue<T> {
@@ -127,6 +136,17 @@ impl<T: Real> OpenGlue<T> {
             }
         }
         let (m, n) = (f0.len(), f1.len());
+        let entries = (m + 1).saturating_mul(n + 1);
+        if m.max(n) > MAX_KEYPOINTS_PER_IMAGE || entries > MAX_ASSIGNMENT_ENTRIES {
+            return Err(Error::invalid(
+                "features",
+                format!(
+                    "image 0 has {m} keypoints and image 1 {n}; the matcher accepts at most {MAX_KEYPOINTS_PER_IMAGE} \
+                     per image and (M+1)·(N+1) ≤ {MAX_ASSIGNMENT_ENTRIES} (here {entries}), which bounds its memory \
+                     to roughly 1.2 GB; keep fewer keypoints (--max-keypoints)"
+                ),
+            ));
+        }
         let iters = self.config.sinkhorn_iters;
         let reg = T::of(self.config.sinkhorn_reg);
         if m == 0 || n == 0 {

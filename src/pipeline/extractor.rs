@@ -58,12 +58,17 @@ impl std::str::FromStr for Flavour {
     }
 }
 
+/// The most keypoints an image may have, [`crate::nn::matcher::MAX_KEYPOINTS_PER_IMAGE`]: what
+/// the matcher accepts.
+pub const MAX_KEYPOINTS: usize = crate::nn::matcher::MAX_KEYPOINTS_PER_IMAGE;
+
 /// Everything that decides the features of an image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExtractSettings {
     /// Detector and descriptor.
     pub flavour: Flavour,
-    /// Keep at most this many keypoints, the strongest by response (0 = all).
+    /// Keep at most this many keypoints, the strongest by response (0 = all, which is an error
+    /// when there are more than [`MAX_KEYPOINTS`]).
     pub max_keypoints: usize,
     /// Diameter of the greedy radius NMS in pixels (≤ 0 disables it). The kornia flavour's NMS is a
     /// square window of `round(nms_diameter)` pixels.
@@ -155,8 +160,18 @@ pub struct Extractor {
 }
 
 impl Extractor {
-    /// Checks the settings (a finite NMS diameter; a resize target within `max_pixels`).
+    /// Checks the settings (a finite NMS diameter; a resize target within `max_pixels`; at most
+    /// [`MAX_KEYPOINTS`] keypoints).
     pub fn new(settings: ExtractSettings) -> Result<Extractor> {
+        if settings.max_keypoints > MAX_KEYPOINTS {
+            return Err(Error::invalid(
+                "--max-keypoints",
+                format!(
+                    "{}, more than the matcher accepts per image ({MAX_KEYPOINTS}); expected 1 to {MAX_KEYPOINTS}, or 0 for all",
+                    settings.max_keypoints
+                ),
+            ));
+        }
         if !settings.nms_diameter.is_finite() {
             return Err(Error::invalid(
                 "--nms-diameter",
@@ -226,11 +241,12 @@ impl Extractor {
         }
         let features = match settings.flavour {
             Flavour::SiftOpencv => {
-                let config = SiftOpencvConfig {
-                    max_keypoints: settings.max_keypoints,
-                    nms_diameter: settings.nms_diameter,
-                    rootsift: true,
-                };
+                // "All" asks for one more than the limit: the keypoints come strongest first either
+                // way, so the result is the same, and a textured image with 10⁵ candidates is not
+                // oriented and described in full just to be refused.
+                let max_keypoints =
+                    if settings.max_keypoints == 0 { MAX_KEYPOINTS + 1 } else { settings.max_keypoints };
+                let config = SiftOpencvConfig { max_keypoints, nms_diameter: settings.nms_diameter, rootsift: true };
                 sift_opencv(&img, &config)?
             }
             Flavour::SiftKornia => {
@@ -243,6 +259,15 @@ impl Extractor {
                 sift_kornia(&img, &config)?
             }
         };
+        if features.len() > MAX_KEYPOINTS {
+            return Err(Error::invalid(
+                format!("features of {source}"),
+                format!(
+                    "--max-keypoints 0 (all) finds more than {MAX_KEYPOINTS} keypoints, more than the matcher accepts \
+                     per image; pass --max-keypoints {MAX_KEYPOINTS} or fewer to keep the strongest"
+                ),
+            ));
+        }
         Ok(ImageFeatures { features, original_size, rotation: rotation % 4 })
     }
 }
