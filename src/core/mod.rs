@@ -11,6 +11,7 @@ pub mod real;
 pub mod rng;
 pub(crate) mod simd;
 pub mod tensor;
+pub mod text;
 
 pub use error::{Error, Result};
 pub use image::GrayImage;

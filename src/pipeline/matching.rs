@@ -57,6 +57,16 @@ pub fn parse_intrinsics(s: &str, what: &str) -> Result<Mat3> {
     }
 }
 
+/// `[fx, fy, cx, cy]` → `K`, checked as [`parse_intrinsics`] checks them ([`check_intrinsics`]);
+/// `what` names the value in errors.
+pub fn intrinsics_from_values(v: [f64; 4], what: &str) -> Result<Mat3> {
+    let [fx, fy, cx, cy] = v;
+    match check_intrinsics(fx, fy, cx, cy) {
+        Ok(()) => Ok(magsac::intrinsics(fx, fy, cx, cy)),
+        Err(why) => Err(Error::invalid(what, format!("{v:?}: {why}"))),
+    }
+}
+
 /// The largest focal length or principal-point coordinate accepted, in pixels. Real cameras stay
 /// far below it (a 100 MP sensor behind a 1000 mm lens is about 2·10⁵ px); beyond it the
 /// normalised coordinates of the essential-matrix solver lose all precision.

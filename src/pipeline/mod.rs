@@ -7,20 +7,23 @@
 //! - [`Matcher`] loads a model (the embedded default, or weights in memory), checks that it fits
 //!   the features, and [`Matcher::match_and_verify`] returns a [`PairResult`], the record
 //!   `openglue match` writes as JSON;
-//! - [`pairs`] parses pairs files and [`evaluation`] computes the metrics `match-pairs` reports.
+//! - [`correspondences`] parses `openglue estimate`'s correspondence CSV and batch JSON lines,
+//!   [`pairs`] parses pairs files and [`evaluation`] computes the metrics `match-pairs` reports.
 //!
 //! The binary adds only argument parsing, file I/O, atomic writes, the feature cache, resume,
 //! the progress bar and the picture.
 
+pub mod correspondences;
 pub mod evaluation;
 mod extractor;
 mod matching;
 pub mod pairs;
 
+pub use correspondences::{batch_lines, parse_batch_line, parse_correspondences_csv, BatchProblem};
 pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures};
 #[cfg(feature = "default-model")]
 pub use matching::DEFAULT_MODEL;
 pub use matching::{
-    check_intrinsics, fnv1a64, geometry_name, parse_geometry, parse_intrinsics, GeometrySettings, Matcher, PairResult,
-    Seconds, DEFAULT_MODEL_NAME, MAX_INTRINSICS_PX,
+    check_intrinsics, fnv1a64, geometry_name, intrinsics_from_values, parse_geometry, parse_intrinsics,
+    GeometrySettings, Matcher, PairResult, Seconds, DEFAULT_MODEL_NAME, MAX_INTRINSICS_PX,
 };

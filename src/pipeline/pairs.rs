@@ -14,8 +14,10 @@
 //! Any other token count, a non-number, a rotation outside 0–3, a K that is not a pinhole matrix
 //! `[[fx, s, cx], [0, fy, cy], [0, 0, 1]]` with positive focal lengths, or a `T_AB` that is not a
 //! rigid motion with a non-zero translation is an error naming the line.
+//! A bad token is quoted short and escaped. A leading UTF-8 byte-order mark is dropped.
 
 use crate::core::error::{Error, Result};
+use crate::core::text::{excerpt, strip_bom};
 use crate::geometry::linalg::{self, Mat3};
 use crate::pipeline::matching::{check_intrinsics, MAX_INTRINSICS_PX};
 
@@ -90,7 +92,7 @@ impl Pair {
 /// Parses a pairs file (see the module docs); `src` names it in errors, which give the line.
 pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
     let mut pairs = Vec::new();
-    for (i, raw) in text.lines().enumerate() {
+    for (i, raw) in strip_bom(text).lines().enumerate() {
         let line = raw.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -100,21 +102,20 @@ pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
         let gt = match tok.len() {
             2 => None,
             n if n >= 38 => {
-                let num = |k: usize| -> Result<f64> {
-                    tok[k]
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|v| v.is_finite())
-                        .ok_or_else(|| bad(format!("token {} is '{}', expected a finite number", k + 1, tok[k])))
-                };
+                let num =
+                    |k: usize| -> Result<f64> {
+                        tok[k].parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
+                            bad(format!("token {} is {}, expected a finite number", k + 1, excerpt(tok[k])))
+                        })
+                    };
                 let rot = |k: usize| -> Result<u8> {
                     match tok[k].parse::<i64>() {
                         Ok(v) if (0..=3).contains(&v) => Ok(v as u8),
                         _ => Err(bad(format!(
-                            "token {} (rotation of image {}) is '{}', expected 0, 1, 2 or 3 quarter turns",
+                            "token {} (rotation of image {}) is {}, expected 0, 1, 2 or 3 quarter turns",
                             k + 1,
                             k - 2,
-                            tok[k]
+                            excerpt(tok[k])
                         ))),
                     }
                 };
@@ -153,4 +154,39 @@ pub fn parse_pairs(text: &str, src: &str) -> Result<Vec<Pair>> {
         pairs.push(Pair { line: i + 1, image0: tok[0].into(), image1: tok[1].into(), gt });
     }
     Ok(pairs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gt_line(rot0: &str, k_a00: &str) -> String {
+        let k = "100 0 50 0 100 40 0 0 1";
+        let t = "1 0 0 0.5 0 1 0 0 0 0 1 0 0 0 0 1";
+        format!("a.png b.png {rot0} 0 {k_a00} 0 50 0 100 40 0 0 1 {k} {t}")
+    }
+
+    #[test]
+    fn a_leading_bom_is_not_part_of_the_first_path() {
+        let p = parse_pairs("\u{feff}a.png b.png\n", "p.txt").unwrap();
+        assert_eq!((p[0].image0.as_str(), p[0].image1.as_str(), p[0].line), ("a.png", "b.png", 1));
+    }
+
+    #[test]
+    fn a_megadepth_line_parses() {
+        let p = parse_pairs(&gt_line("1", "100"), "p.txt").unwrap();
+        let gt = p[0].gt.as_ref().unwrap();
+        assert_eq!((gt.rot0, gt.rot1, gt.t), (1, 0, [0.5, 0.0, 0.0]));
+        assert_eq!(gt.k0, [[100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]]);
+    }
+
+    #[test]
+    fn a_huge_or_invisible_bad_token_is_quoted_short_and_escaped() {
+        let huge = "9".repeat(5_000_000) + "x";
+        let e = parse_pairs(&gt_line("0", &huge), "p.txt").unwrap_err().to_string();
+        assert!(e.starts_with("p.txt: line 1: token 5 is \"999"), "{e}");
+        assert!(e.len() < 300, "{} bytes of error", e.len());
+        let e = parse_pairs(&gt_line("\u{200b}1", "100"), "p.txt").unwrap_err().to_string();
+        assert!(e.contains(r#"token 3 (rotation of image 0) is "\u{200b}1""#), "{e}");
+    }
 }

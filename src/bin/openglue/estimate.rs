@@ -9,7 +9,8 @@
 //!
 //! `corr.csv`: one correspondence `x0,y0,x1,y1` per line, pixels (x right, y down). Blank lines and
 //! one header line (the first non-blank line, when it is not numeric) are skipped; any other line
-//! that is not four finite numbers is an error naming its line number (1-based).
+//! that is not four finite numbers is an error naming its line number (1-based). See
+//! [`openglue::pipeline::correspondences`] for the exact formats of this file and the batch file.
 //!
 //! `E.json`: `model` (the kind), `found`, `matrix` (3×3 row-major; E maps calibrated points
 //! `x̃1ᵀ E x̃0 = 0`, F pixels, H `x̃1 ∼ H x̃0`), for essential `R`, `t` (`X1 = R X0 + t`, |t| = 1) and
@@ -28,12 +29,11 @@ use std::path::PathBuf;
 use clap::Args;
 use openglue::geometry::linalg::Mat3;
 use openglue::geometry::magsac::{self, MagsacConfig, ModelKind};
-use openglue::geometry::solvers::Point;
 use openglue::Error;
 use serde::Serialize;
 
 use crate::common::{read, Outputs, TEXT};
-use openglue::pipeline::{geometry_name, parse_intrinsics};
+use openglue::pipeline::{batch_lines, geometry_name, parse_batch_line, parse_correspondences_csv, parse_intrinsics};
 
 use crate::args::model_kind_parser;
 
@@ -74,40 +74,6 @@ pub struct EstimateArgs {
     output: PathBuf,
 }
 
-/// Parses the correspondence CSV (see the module documentation).
-pub fn parse_csv(text: &str, src: &str) -> Result<(Vec<Point>, Vec<Point>), Error> {
-    let (mut a, mut b) = (Vec::new(), Vec::new());
-    let mut seen_first = false;
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() {
-            continue;
-        }
-        let first = !seen_first;
-        seen_first = true;
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        let nums: Vec<Option<f64>> = fields.iter().map(|f| f.parse::<f64>().ok()).collect();
-        if first && nums.iter().all(|n| n.is_none()) {
-            continue; // header
-        }
-        let bad = |why: &str| Error::format(src, format!("line {}: {why}: '{line}'", i + 1));
-        if fields.len() != 4 {
-            return Err(bad(&format!("expected 4 comma-separated values x0,y0,x1,y1, found {}", fields.len())));
-        }
-        let mut v = [0.0; 4];
-        for (k, n) in nums.iter().enumerate() {
-            match n {
-                Some(x) if x.is_finite() => v[k] = *x,
-                Some(_) => return Err(bad(&format!("value {} is not finite", k + 1))),
-                None => return Err(bad(&format!("value {} is not a number", k + 1))),
-            }
-        }
-        a.push([v[0], v[1]]);
-        b.push([v[2], v[3]]);
-    }
-    Ok((a, b))
-}
-
 #[derive(Serialize)]
 struct Output {
     model: &'static str,
@@ -128,15 +94,6 @@ struct Output {
     threshold: f64,
     confidence: f64,
     seed: u64,
-}
-
-#[derive(serde::Deserialize)]
-struct BatchProblem {
-    x0: Vec<Point>,
-    x1: Vec<Point>,
-    k0: Option<[f64; 4]>,
-    k1: Option<[f64; 4]>,
-    seed: Option<u64>,
 }
 
 #[derive(Serialize)]
@@ -165,14 +122,10 @@ fn run_batch(a: &EstimateArgs, path: &std::path::Path, kind: ModelKind) -> Resul
     let bytes = read(path, TEXT)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
     let mut out = String::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let bad = |why: String| Error::format(&src, format!("line {}: {why}", i + 1));
-        let p: BatchProblem = serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
-        let k = |v: Option<[f64; 4]>| v.map(|k| magsac::intrinsics(k[0], k[1], k[2], k[3]));
-        let ks = match (kind, k(p.k0), k(p.k1)) {
+    for (line_no, line) in batch_lines(text) {
+        let bad = |why: String| Error::format(&src, format!("line {line_no}: {why}"));
+        let p = parse_batch_line(line, &src, line_no)?;
+        let ks = match (kind, p.k0, p.k1) {
             (ModelKind::Essential, Some(k0), Some(k1)) => Some((k0, k1)),
             (ModelKind::Essential, _, _) => return Err(bad("essential estimation needs k0 and k1".into())),
             _ => None,
@@ -231,7 +184,7 @@ pub fn run(a: EstimateArgs) -> Result<(), Error> {
     let src = input.display().to_string();
     let bytes = read(input, TEXT)?;
     let text = std::str::from_utf8(&bytes).map_err(|e| Error::format(&src, format!("not UTF-8 text: {e}")))?;
-    let (x0, x1) = parse_csv(text, &src)?;
+    let (x0, x1) = parse_correspondences_csv(text, &src)?;
     let m = kind.sample_size();
     if x0.len() < m {
         return Err(Error::invalid(&src, format!("{} correspondences, at least {m} needed for {name}", x0.len())));
