@@ -7,6 +7,7 @@ use std::collections::HashMap;
 
 use crate::core::error::{Error, Result};
 use crate::core::tensor::StateDict;
+use crate::core::text::shorten;
 use crate::io::safetensors::{looks_like_safetensors, read_safetensors, write_safetensors, OwnedTensor};
 use crate::io::torch;
 use crate::nn::config::{MatcherConfig, CONFIG_METADATA_KEY};
@@ -34,13 +35,7 @@ pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
     } else if looks_like_safetensors(bytes) {
         let c = read_safetensors(bytes, source)?;
         let config = match c.metadata.get(CONFIG_METADATA_KEY) {
-            Some(json) => Some(serde_json::from_str::<MatcherConfig>(json).map_err(|e| {
-                Error::format_with_source(
-                    source,
-                    format!("metadata '{CONFIG_METADATA_KEY}' is not a valid config: {e}"),
-                    e,
-                )
-            })?),
+            Some(json) => Some(parse_stored_config(json, source)?),
             None => None,
         };
         (StateDict { source: source.into(), tensors: c.tensors }, config)
@@ -64,6 +59,16 @@ pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
         return Err(Error::format(source, "the file holds no tensors"));
     }
     Ok(LoadedWeights { state_dict: sd, config })
+}
+
+/// Parses the config JSON a converted safetensors file stores under [`CONFIG_METADATA_KEY`];
+/// `source` names the file in errors, which keep the JSON error as their source.
+pub fn parse_stored_config(json: &str, source: &str) -> Result<MatcherConfig> {
+    serde_json::from_str::<MatcherConfig>(json).map_err(|e| {
+        // serde_json quotes an offending string value whole: a huge one is cut.
+        let why = shorten(&e.to_string(), 300);
+        Error::format_with_source(source, format!("metadata '{CONFIG_METADATA_KEY}' is not a valid config: {why}"), e)
+    })
 }
 
 /// Serialises a state dict and its config as safetensors (what `openglue convert` writes). Tensors
@@ -106,5 +111,16 @@ mod tests {
         let json = e.source().and_then(|s| s.downcast_ref::<serde_json::Error>()).expect("a serde_json::Error source");
         assert!(json.is_eof(), "{json}");
         assert!(text.ends_with(&json.to_string()), "{text}");
+    }
+
+    #[test]
+    fn a_huge_string_in_the_stored_config_is_not_echoed_whole() {
+        let json = format!(r#"{{"descriptor_dim": 4, "attention": "{}"}}"#, "x".repeat(1_000_000));
+        let e = parse_stored_config(&json, "big.safetensors").unwrap_err().to_string();
+        assert!(
+            e.starts_with("big.safetensors: metadata 'openglue_config' is not a valid config: unknown variant"),
+            "{e}"
+        );
+        assert!(e.len() < 500, "{} bytes of error", e.len());
     }
 }
