@@ -223,7 +223,9 @@ mod tests {
         assert!(text.starts_with("bad.png: cannot read the image header: "), "{text}");
         let cause = e.source().expect("the image error is the source");
         let image_error = cause.downcast_ref::<image::ImageError>().expect("an image::ImageError");
-        assert!(text.ends_with(&image_error.to_string()), "{text}");
+        // The message is the crate's own words; the decoder's text stays available as the source.
+        assert!(text.contains("the PNG data is corrupt or truncated"), "{text}");
+        assert!(!image_error.to_string().is_empty());
         // Errors of the crate's own checks have no source.
         assert!(decode_gray_opencv(b"", "empty.png", DEFAULT_MAX_PIXELS).unwrap_err().source().is_none());
     }
