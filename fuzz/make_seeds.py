@@ -152,7 +152,7 @@ def main():
 
     # pairs_file: both formats (a MegaDepth line with 38 tokens and an overlap score).
     k = "500 0 320 0 500 240 0 0 1"
-    pose = "0.99 -0.01 0.1 0.5 0.01 1 0 0.02 -0.1 0 0.99 -0.3 0 0 0 1"
+    pose = "0.995004165 0 0.0998334166 0.5 0 1 0 0.02 -0.0998334166 0 0.995004165 -0.3 0 0 0 1"
     out("pairs_file", "plain.txt", "# image pairs\na.png b.png\n\n  sub/c.jpg\td.jpg  \r\n")
     out("pairs_file", "megadepth.txt", f"\ufeffscene/1.jpg scene/2.jpg 0 3 {k} {k} {pose} 0.42\nx.png y.png 1 2 {k} {k} {pose}\n")
 

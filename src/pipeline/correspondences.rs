@@ -170,11 +170,12 @@ mod tests {
 
     #[test]
     fn batch_intrinsics_are_checked_and_the_error_names_the_line() {
-        for (k, what) in [("[0, 100, 5, 5]", "k0"), ("[100, -1, 5, 5]", "k0")] {
-            let line = format!(r#"{{"x0": [], "x1": [], "{what}": {k}}}"#);
+        for (k, why) in [("[0, 100, 5, 5]", "fx = 0 must be positive"), ("[100, -1, 5, 5]", "fy = -1 must be positive")]
+        {
+            let line = format!(r#"{{"x0": [], "x1": [], "k0": {k}}}"#);
             let e = parse_batch_line(&line, "b.jsonl", 4).unwrap_err().to_string();
             assert!(e.starts_with("b.jsonl: line 4: invalid k0: "), "{e}");
-            assert!(e.contains("fx, fy > 0"), "{e}");
+            assert!(e.contains(why), "{e}");
         }
         let e = parse_batch_line(r#"{"x0": [], "x1": [], "k1": [1, 1, 0]}"#, "b.jsonl", 2).unwrap_err().to_string();
         assert!(e.starts_with("b.jsonl: line 2: "), "{e}");
