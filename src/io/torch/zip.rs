@@ -350,8 +350,11 @@ fn local_data<'a>(bytes: &'a [u8], e: &CentralEntry, source: &str) -> Result<&'a
         ))
     })?;
     let data = &bytes[data];
-    // torch writes 0 when it saves without checksums; any other value must match.
-    if e.crc32 != 0 {
+    // torch writes 0 when it saves without checksums; any other value must match. Fuzz builds
+    // (`--cfg fuzzing`) skip the comparison, as image decoders' fuzz builds skip theirs: almost
+    // every mutated input would stop here, and the pickle and tensor readers behind it would go
+    // unexplored.
+    if e.crc32 != 0 && !cfg!(fuzzing) {
         let computed = crc32(data);
         if computed != e.crc32 {
             return Err(err(format!(
