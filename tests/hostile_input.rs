@@ -93,7 +93,12 @@ fn requested_settings_out_of_range_are_refused() {
     assert!(error_text(OpenGlue::<f32>::from_bytes(&bytes, "m", &hints)).contains("sinkhorn_iters = 0"));
     let hints = ConfigHints { num_heads: Some(0), ..Default::default() };
     let e = error_text(OpenGlue::<f32>::from_bytes(&bytes, "m.safetensors", &hints));
-    assert!(e.contains("m.safetensors") && e.contains("0 attention heads (requested)") && e.contains("D = 16"), "{e}");
+    assert!(
+        e.contains("m.safetensors")
+            && e.contains("0 attention heads (requested, e.g. with --heads)")
+            && e.contains("D = 16"),
+        "{e}"
+    );
     // A config built in code is checked too.
     let config = MatcherConfig { sinkhorn_reg: f64::NAN, ..small_config() };
     let e = error_text(OpenGlue::<f32>::from_state_dict(&random_state_dict(&small_config(), 1), config));

@@ -246,7 +246,8 @@ impl MatcherConfig {
             (None, None) => 4,
         };
         if num_heads == 0 || d % num_heads != 0 {
-            let origin = if hints.num_heads.is_some() { "requested" } else { "in the stored config" };
+            let origin =
+                if hints.num_heads.is_some() { "requested, e.g. with --heads" } else { "in the stored config" };
             return Err(Error::Config(format!(
                 "{}: {num_heads} attention heads ({origin}) do not divide the descriptor width D = {d} \
                  (linear_proj.weight); the heads must be a divisor of D",
