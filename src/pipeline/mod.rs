@@ -20,7 +20,7 @@ mod matching;
 pub mod pairs;
 
 pub use correspondences::{batch_lines, parse_batch_line, parse_correspondences_csv, BatchProblem};
-pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures};
+pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures, MAX_KEYPOINTS};
 #[cfg(feature = "default-model")]
 pub use matching::DEFAULT_MODEL;
 pub use matching::{
