@@ -39,7 +39,7 @@ for t in "${targets[@]}"; do
   cp -r corpus/"$t"/. "$work"/
   echo "== fuzz $t for ${seconds}s"
   # shellcheck disable=SC2086
-  if ! "target/$host/release/$t" "$work" -max_total_time="$seconds" -timeout=1 \
+  if ! "${CARGO_TARGET_DIR:-target}/$host/release/$t" "$work" -max_total_time="$seconds" -timeout=1 \
       -rss_limit_mb=1024 -malloc_limit_mb=1024 -artifact_prefix="artifacts/$t/" \
       -print_final_stats=1 ${FUZZ_JOBS:+-fork=$FUZZ_JOBS} ${FUZZ_ARGS:-} 2>"target/$t.log"; then
     failed+=("$t")
