@@ -432,6 +432,27 @@ fn memoised_dict_is_seen_filled() {
 }
 
 #[test]
+fn the_state_dict_entry_is_state_dict_or_else_model_state_dict() {
+    let data = || vec![("0", f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))];
+    let inner =
+        |p: P, name: &str, offset: i64| p.s(name).op(b'}').mark().s("w").tensor("0", 6, offset, &[1], &[1]).op(b'u');
+    // pytorch-superpoint: {'n_iter', 'model_state_dict', 'optimizer_state_dict'}.
+    let p = inner(P::new().op(b'}').mark().s("n_iter").int(3), "model_state_dict", 1);
+    let pkl = inner(p, "optimizer_state_dict", 2).op(b'u').stop();
+    let sd = read_torch_checkpoint(&checkpoint(&pkl, &data()), "t").unwrap();
+    assert_eq!(sd.get("w").unwrap().data, vec![2.0]);
+    // Both: 'state_dict' wins, wherever it is.
+    let p = inner(P::new().op(b'}').mark(), "model_state_dict", 1);
+    let pkl = inner(p, "state_dict", 4).op(b'u').stop();
+    let sd = read_torch_checkpoint(&checkpoint(&pkl, &data()), "t").unwrap();
+    assert_eq!(sd.get("w").unwrap().data, vec![5.0]);
+    // A tensor named 'model_state_dict' in a plain state dict is just a tensor.
+    let pkl = P::new().op(b'}').mark().s("model_state_dict").tensor("0", 6, 0, &[1], &[1]).op(b'u').stop();
+    let sd = read_torch_checkpoint(&checkpoint(&pkl, &data()), "t").unwrap();
+    assert_eq!(sd.get("model_state_dict").unwrap().data, vec![1.0]);
+}
+
+#[test]
 fn duplicate_keys_last_wins() {
     let pkl = P::new()
         .op(b'}')
@@ -681,6 +702,27 @@ fn memo_reference_bombs() {
     assert!(start.elapsed() < Duration::from_secs(5));
     // A multi-megabyte global name referenced by a million REDUCEs: the unit test
     // pickle::tests::memo_reference_bombs.
+
+    // A 60 000-byte storage key, memoised, named by the persistent ids of 100 000 tensors:
+    // building and hashing its zip entry name once per persistent id copies and hashes 6 GB
+    // (about 1.5 s on the development machine, and unbounded for larger files); once per key
+    // object it takes about 0.1 s.
+    let long = "7".repeat(60_000);
+    let mut p = P::new().s(&long).put(0).op(b'0').s("storage").put(1).op(b'0');
+    p = p.global("torch", "FloatStorage").put(2).op(b'0').s("cpu").put(3).op(b'0');
+    p = p.global("torch._utils", "_rebuild_tensor").put(4).op(b'0').op(b'}').mark();
+    let n = 100_000;
+    for i in 0..n {
+        p = p.s(&format!("k{i}")).get(4).mark().mark().get(1).get(2).get(0).get(3).op(b'K').op(6);
+        p = p.op(b't').op(b'Q').op(b'K').op((i % 6) as u8).op(b')').op(b')').op(b't').op(b'R');
+    }
+    let pkl = p.op(b'u').stop();
+    let z = checkpoint(&pkl, &[(&long, f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))]);
+    let start = Instant::now();
+    let sd = read_torch_checkpoint(&z, "t").unwrap();
+    assert_eq!(sd.tensors.len(), n);
+    assert_eq!(sd.get("k99999").unwrap().data, vec![4.0]);
+    assert!(start.elapsed() < Duration::from_secs(1), "{:?}", start.elapsed());
 }
 
 // ---------------------------------------------------------------------------------------------
