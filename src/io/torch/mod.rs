@@ -1,7 +1,10 @@
-//! Safe reading of PyTorch checkpoints: the zip format `torch.save` writes since torch 1.6,
-//! i.e. plain `.pth` state dicts and PyTorch Lightning `.ckpt` files.
+//! Safe reading of PyTorch checkpoints in both `torch.save` formats: the zip format of
+//! torch >= 1.6 (plain `.pth` state dicts, PyTorch Lightning `.ckpt` files) and the legacy
+//! format of torch 0.1.10 to 1.5 (most published weights of 2017-2020: SuperPoint, kornia's
+//! AffNet/OriNet, HardNet, pytorch-superpoint `.pth.tar` checkpoints). [`read_torch_checkpoint`]
+//! tells them apart by the bytes.
 //!
-//! # Format
+//! # Zip format
 //!
 //! The archive holds one top-level folder (`archive/`, or the file stem, or anything else):
 //! `<prefix>/data.pkl` is a pickle of the saved object, each tensor storage is a STORED entry
@@ -12,12 +15,22 @@
 //! legacy storage class, such as uint16; `_rebuild_parameter` around it for `nn.Parameter`;
 //! `torch._tensor._rebuild_from_type_v2` for tensors carrying Python attributes).
 //!
+//! # Legacy format
+//!
+//! Not an archive but pickles back to back: a magic number, the format version 1001, a
+//! description of the writer, the saved object, and the list of storage keys, followed by
+//! each listed storage's raw little-endian elements after an 8-byte element count. Storages
+//! are persistent ids `('storage', type, root_key, location, numel, view_metadata)`; tensors
+//! are rebuilt by the same functions (by the 4-argument `torch._utils._rebuild_tensor` in files
+//! of torch < 0.4), and Python 2 era files pickle OrderedDicts as `OrderedDict([[key, value],
+//! ...])`. Views of storages (`view_metadata`) are supported. See the `legacy` submodule.
+//!
 //! # Which state dict
 //!
 //! The saved object must be a dict. Its `state_dict` entry (Lightning, kornia, HardNet) or, if
 //! there is none holding a dict, its `model_state_dict` entry (pytorch-superpoint) is the state
-//! dict; without either, the dict itself is (a plain state dict). A whole pickled `nn.Module` is
-//! not a dict and is refused.
+//! dict; without either, the dict itself is (a plain state dict). The same rule holds for both
+//! formats. A whole pickled `nn.Module` is not a dict and is refused.
 //!
 //! # Safety
 //!
@@ -27,20 +40,21 @@
 //! rebuild functions. Everything outside the state dict (optimizer states, schedulers,
 //! callbacks, loops, OmegaConf hyper-parameters, ...) is parsed into inert placeholders and
 //! never materialised. The code is safe Rust with no file system, threads or recursion over the
-//! input, and every size is bounded: zip offsets and lengths are checked against the buffer,
-//! pickle memory is linear in the pickle's length, tensor sizes are multiplied with overflow
-//! checks and must fit inside their storage, and the storage must fit inside its zip entry.
-//! Storage keys are looked up once per key object, so a memoised key named by a million
-//! persistent ids costs one lookup.
+//! input, and every size is bounded: zip offsets and lengths and legacy storage records are
+//! checked against the buffer, pickle memory is linear in the pickle's length, tensor sizes are
+//! multiplied with overflow checks and must fit inside their storage, and the storage must fit
+//! inside its zip entry or record. Storage keys are looked up once per key object, so a
+//! memoised key named by a million persistent ids costs one lookup.
 //! Elements are widened to f64, so the output can be larger than the input; the total number of
 //! elements materialised is capped at `4 × file length + 2^20`, which any checkpoint whose
 //! tensors do not overlap satisfies (each element takes at least one stored byte) while
 //! stride-0 or aliased views cannot inflate a small file into a huge allocation.
 //!
-//! Not supported (clear errors): compressed zip entries, the legacy pre-1.6 tar/raw format,
-//! protocol-5 out-of-band buffers, and complex, quantized, sparse or meta tensors in the
-//! state dict.
+//! Not supported (clear errors): compressed zip entries, the tar archive format of
+//! torch < 0.1.10, protocol-5 out-of-band buffers, and complex, quantized, sparse or meta
+//! tensors in the state dict.
 
+mod legacy;
 mod materialise;
 pub(crate) mod pickle;
 mod zip;
@@ -51,9 +65,10 @@ use crate::core::error::{quoted, quoted_name, Error, Result};
 use crate::core::tensor::StateDict;
 
 use materialise::{read_state_dict, StorageBytes};
-use pickle::{ObjId, Pickle, Storage};
+use pickle::{Format, ObjId, Pickle, Storage};
 
-/// Reads the state dict of a torch.save zip checkpoint held in memory. `source` names the file in errors.
+/// Reads the state dict of a `torch.save` checkpoint held in memory, in either format (see the
+/// module docs). `source` names the file in errors.
 ///
 /// The saved object must be a dict. Training checkpoints: its `state_dict` entry (Lightning,
 /// kornia, HardNet) or else its `model_state_dict` entry (pytorch-superpoint), whichever is
@@ -63,22 +78,22 @@ use pickle::{ObjId, Pickle, Storage};
 /// callbacks, loops, hyper_parameters with OmegaConf objects, ...) is parsed but never
 /// materialised; unknown globals become inert placeholders.
 pub fn read_torch_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
-    if !is_zip(bytes) {
-        return Err(Error::format(
-            source,
-            format!(
-                "not a torch zip checkpoint ({} bytes, does not start with a zip header); \
-                 legacy (torch < 1.6) checkpoints are not supported",
-                bytes.len()
-            ),
-        ));
+    if is_zip(bytes) {
+        read_zip_checkpoint(bytes, source)
+    } else {
+        legacy::read_legacy_checkpoint(bytes, source)
     }
-    read_zip_checkpoint(bytes, source)
 }
 
 /// True when the bytes look like a zip archive (for format sniffing).
 pub fn is_zip(bytes: &[u8]) -> bool {
     zip::looks_like_zip(bytes)
+}
+
+/// True when the bytes start like a legacy (torch < 1.6) `torch.save` file: a pickle of its
+/// magic number (for format sniffing; the file may still turn out to be corrupt).
+pub fn is_legacy_torch(bytes: &[u8]) -> bool {
+    legacy::starts_with_magic(bytes)
 }
 
 fn read_zip_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
@@ -101,7 +116,7 @@ fn read_zip_checkpoint(bytes: &[u8], source: &str) -> Result<StateDict> {
         },
     };
     let context = format!("zip entry {}", quoted_name(&pkl.name));
-    let p = pickle::unpickle_in(pkl.data, source, &context)?;
+    let p = pickle::unpickle_in(pkl.data, source, &context, Format::Zip)?;
     let mut storages = ZipStorages { archive: &archive, prefix, source, by_key: HashMap::new() };
     read_state_dict(&p, &mut storages, big_endian, bytes.len(), source, &context)
 }

@@ -16,7 +16,9 @@
 //! input. Each opcode consumes at least one input byte and creates at most a few arena objects
 //! (GLOBAL: module, name and the global), every container element was first pushed by an
 //! opcode, and strings are stored once and referenced by index (a GLOBAL's name, a storage key),
-//! so all memory is linear in the input length; on top of that the arena, stack, memo and MARK depth have absolute caps. Every length
+//! so all memory is linear in the input length; the one copy, of the items of a Python 2
+//! style `OrderedDict(items)` call, is charged against a budget of one item per input byte.
+//! On top of that the arena, stack, memo and MARK depth have absolute caps. Every length
 //! field is checked against the remaining input before anything is allocated. No code walks the
 //! object graph recursively, so deeply nested (even self-referencing) data cannot overflow the
 //! native stack.
@@ -137,15 +139,42 @@ impl DType {
     }
 }
 
-/// A storage named by a `('storage', type, key, location, numel)` persistent id. Its bytes are
-/// the zip entry `<prefix>/data/<key>`, `numel * dtype.size()` long.
+/// Which `torch.save` format a pickle comes from; the two name storages differently.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// The zip format (torch >= 1.6): `('storage', type, key, location, numel)`.
+    Zip,
+    /// The legacy format (torch < 1.6): `('storage', type, root_key, location, numel,
+    /// view_metadata)`, `view_metadata` being `None` or `(view_key, offset, numel)`; and
+    /// `('module', class, source_file, source)` for an `nn.Module` class saved with a whole module,
+    /// which stands for the class (an inert global here).
+    Legacy,
+}
+
+/// A storage named by a storage persistent id (see [`Format`]). In a zip checkpoint its bytes
+/// are the zip entry `<prefix>/data/<key>`, `numel * dtype.size()` long; in a legacy file they
+/// are the raw record of `key` after the pickles.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Storage {
-    /// An [`Object::Str`]: the storage's name in the archive.
+    /// An [`Object::Str`]: the storage's name (the root storage's, for a legacy view).
     pub key: ObjId,
     /// Element type of the storage class (`UntypedStorage` counts bytes, as `U8`).
     pub dtype: DType,
-    /// Number of elements (of `dtype`) in the storage.
+    /// Number of elements (of `dtype`) in the (root) storage.
+    pub numel: u64,
+    /// Legacy files only: the part of the root storage this storage is, when it is a view.
+    pub view: Option<StorageView>,
+}
+
+/// A legacy storage view: elements `offset .. offset + numel` (of the storage's dtype) of the
+/// root storage, itself named `key`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StorageView {
+    /// An [`Object::Str`]: the view's own name.
+    pub key: ObjId,
+    /// First element of the root storage in the view.
+    pub offset: u64,
+    /// Elements in the view.
     pub numel: u64,
 }
 
@@ -175,8 +204,9 @@ pub enum Object {
     Bool(bool),
     /// An integer in the i64 range.
     Int(i64),
-    /// An integer outside the i64 range; its value is not kept.
-    BigInt,
+    /// An integer outside the i64 range, with its value when that fits in an i128 (the legacy
+    /// format's magic number does; larger values are not kept).
+    BigInt(Option<i128>),
     /// A Python float.
     Float(f64),
     /// A `str` (or a protocol-0/1 string that is valid UTF-8).
@@ -230,7 +260,7 @@ impl Object {
             Object::None => "None",
             Object::Bool(_) => "bool",
             Object::Int(_) => "int",
-            Object::BigInt => "big int",
+            Object::BigInt(_) => "big int",
             Object::Float(_) => "float",
             Object::Str(_) => "str",
             Object::Bytes(_) => "bytes",
@@ -253,12 +283,24 @@ impl Object {
 pub struct Pickle {
     objects: Vec<Object>,
     root: ObjId,
+    end: usize,
 }
 
 impl Pickle {
     /// The unpickled object (what STOP popped).
     pub fn root(&self) -> ObjId {
         self.root
+    }
+
+    /// How many bytes of the input the pickle took, up to and including its STOP opcode: where
+    /// the next pickle of a legacy file starts.
+    pub fn end(&self) -> usize {
+        self.end
+    }
+
+    /// Every object with its id, in creation order (the order of the opcodes that made them).
+    pub fn objects(&self) -> impl Iterator<Item = (ObjId, &Object)> {
+        self.objects.iter().enumerate()
     }
 
     /// The object `id`. Ids come from this pickle, so they are always in range.
@@ -289,9 +331,11 @@ impl Pickle {
     }
 }
 
-/// Unpickles `data`. `source` names the file and `context` the place in it (a zip entry) in
-/// errors, which read `"<source>: <context>: pickle opcode 0x.. (NAME) at byte offset N: ..."`.
-pub fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pickle> {
+/// Unpickles the pickle at the start of `data` (bytes after its STOP are not read), whose
+/// persistent ids follow `format`. `source` names the file and `context` the place in it (a
+/// zip entry, a pickle of a legacy file) in errors, which read
+/// `"<source>: <context>: pickle opcode 0x.. (NAME) at byte offset N: ..."`.
+pub fn unpickle_in(data: &[u8], source: &str, context: &str, format: Format) -> Result<Pickle> {
     let mut m = Machine {
         data,
         pos: 0,
@@ -300,6 +344,8 @@ pub fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pickle> {
         marks: Vec::new(),
         memo: HashMap::new(),
         max_objects: MAX_OBJECTS.min(data.len().saturating_mul(2).saturating_add(64)),
+        format,
+        copy_budget: data.len(),
     };
     loop {
         let at = m.pos;
@@ -311,7 +357,7 @@ pub fn unpickle_in(data: &[u8], source: &str, context: &str) -> Result<Pickle> {
         };
         m.pos += 1;
         match m.step(op) {
-            Ok(Some(root)) => return Ok(Pickle { objects: m.objects, root }),
+            Ok(Some(root)) => return Ok(Pickle { objects: m.objects, root, end: m.pos }),
             Ok(None) => {}
             Err(msg) => {
                 return Err(Error::format(
@@ -410,6 +456,10 @@ struct Machine<'a> {
     marks: Vec<usize>,
     memo: HashMap<u64, ObjId>,
     max_objects: usize,
+    format: Format,
+    /// Dict entries that `OrderedDict(items)` calls may still copy. A memoised items list
+    /// passed to a million calls would otherwise copy it a million times.
+    copy_budget: usize,
 }
 
 /// What a REDUCE/NEWOBJ produces: a fresh object or an existing one (`_rebuild_parameter`
@@ -851,8 +901,8 @@ impl<'a> Machine<'a> {
             }
             b'Q' => {
                 let pid = self.pop()?;
-                let o = self.persistent(pid);
-                self.push_new(o)?;
+                let made = self.persistent(pid);
+                self.push_made(made)?;
             }
             0x82 => {
                 self.u8()?;
@@ -973,9 +1023,13 @@ impl<'a> Machine<'a> {
         };
         Ok(match callee {
             Callee::Other => opaque,
-            // OrderedDict pickles as a call with no arguments followed by SETITEMS; a call with
-            // initial items would need copying them, so it stays opaque.
+            // Python 3 pickles an OrderedDict as a call with no arguments followed by SETITEMS,
+            // Python 2 (old legacy checkpoints) as a call with a list of [key, value] lists.
             Callee::OrderedDict if n_args == Some(0) => Made::New(Object::Dict(Vec::new())),
+            Callee::OrderedDict if n_args == Some(1) => {
+                let items = arg(0);
+                self.ordered_dict_from(items, callable)?
+            }
             Callee::OrderedDict => opaque,
             Callee::RebuildTensor(version) => {
                 let (arity, text): (&[usize], &str) = match version {
@@ -1035,6 +1089,41 @@ impl<'a> Machine<'a> {
         })
     }
 
+    /// `OrderedDict(items)`: a dict holding the pairs of a list or tuple of 2-element lists or
+    /// tuples, or a dict's entries. The pairs are copied, as Python does, so a later change of
+    /// `items` does not show; the copies of all calls together are bounded by the input length.
+    /// Other arguments leave the call opaque (Python would fail, or need to run code).
+    fn ordered_dict_from(&mut self, items: ObjId, callable: ObjId) -> R<Made> {
+        let opaque = Made::New(Object::Opaque { class: Some(callable) });
+        let n = match &self.objects[items] {
+            Object::Dict(v) => v.len(),
+            Object::List(v) | Object::Tuple(v) => v.len(),
+            _ => return Ok(opaque),
+        };
+        if n > self.copy_budget {
+            return Err(format!(
+                "OrderedDict calls copy more than {} items in total (limit for a pickle of that many bytes)",
+                self.data.len()
+            ));
+        }
+        self.copy_budget -= n;
+        let pairs = match &self.objects[items] {
+            Object::Dict(v) => v.clone(),
+            Object::List(v) | Object::Tuple(v) => {
+                let mut pairs = Vec::with_capacity(n);
+                for &item in v {
+                    match &self.objects[item] {
+                        Object::List(kv) | Object::Tuple(kv) if kv.len() == 2 => pairs.push((kv[0], kv[1])),
+                        _ => return Ok(opaque),
+                    }
+                }
+                pairs
+            }
+            _ => return Ok(opaque),
+        };
+        Ok(Made::New(Object::Dict(pairs)))
+    }
+
     /// Validates `(storage, storage_offset, size, stride, requires_grad, hooks, [dtype])`. An
     /// invalid storage argument is passed through as is so that its own message reaches the user.
     fn rebuild_tensor(&self, a: &[ObjId], v3: bool) -> std::result::Result<TensorMeta, RebuildError> {
@@ -1092,22 +1181,35 @@ impl<'a> Machine<'a> {
         Ok(items.len())
     }
 
-    /// BINPERSID: torch's `('storage', storage_type, key, location, numel)`.
-    fn persistent(&self, pid: ObjId) -> Object {
-        let bad = |m: String| Object::Invalid(format!("storage persistent id: {m}"));
+    /// BINPERSID: a storage persistent id (see [`Format`]), or in legacy files a module class.
+    fn persistent(&self, pid: ObjId) -> Made {
+        let bad = |m: String| Made::New(Object::Invalid(format!("storage persistent id: {m}")));
         let Object::Tuple(t) = &self.objects[pid] else {
             return bad(format!("is {}, expected a tuple", self.objects[pid].a_kind()));
         };
-        let is_storage = match t.first().map(|&i| &self.objects[i]) {
-            Some(Object::Str(s)) => s == "storage",
-            Some(Object::Bytes(b)) => b == b"storage",
+        let tag = |name: &str| match t.first().map(|&i| &self.objects[i]) {
+            Some(Object::Str(s)) => s == name,
+            Some(Object::Bytes(b)) => b == name.as_bytes(),
             _ => false,
         };
-        if !is_storage {
+        if self.format == Format::Legacy && tag("module") {
+            // torch.load returns the class itself (after comparing its source, which is
+            // irrelevant to data): keep the class global, inert.
+            return match t.len() {
+                4 => Made::Existing(t[1]),
+                n => Made::New(Object::Invalid(format!("module persistent id has {n} fields, expected 4"))),
+            };
+        }
+        if !tag("storage") {
             return bad("does not start with 'storage'".to_string());
         }
-        if t.len() != 5 {
-            return bad(format!("has {} fields, expected 5", t.len()));
+        let fields = match self.format {
+            Format::Zip => 5,
+            Format::Legacy => 6,
+        };
+        if t.len() != fields {
+            let which = if self.format == Format::Zip { "zip" } else { "legacy" };
+            return bad(format!("has {} fields, expected {fields} in a {which} checkpoint", t.len()));
         }
         let dtype = match self.global_name(t[1]) {
             Some((m, "UntypedStorage")) if m == "torch" || m == "torch.storage" => DType::U8,
@@ -1125,11 +1227,31 @@ impl<'a> Machine<'a> {
         if !matches!(self.objects[t[3]], Object::Str(_) | Object::Bytes(_)) {
             return bad(format!("location is {}, expected a str", self.objects[t[3]].a_kind()));
         }
-        let numel = match self.objects[t[4]] {
-            Object::Int(v) if v >= 0 => v as u64,
-            ref o => return bad(format!("numel is {}, expected a non-negative int", describe_int(o))),
+        let count = |id: ObjId| match self.objects[id] {
+            Object::Int(v) if v >= 0 => Ok(v as u64),
+            ref o => Err(describe_int(o)),
         };
-        Object::Storage(Storage { key: t[2], dtype, numel })
+        let numel = match count(t[4]) {
+            Ok(n) => n,
+            Err(d) => return bad(format!("numel is {d}, expected a non-negative int")),
+        };
+        let view = match t.get(5).map(|&v| (v, &self.objects[v])) {
+            None | Some((_, Object::None)) => None,
+            Some((_, Object::Tuple(v))) if v.len() == 3 => {
+                if !matches!(self.objects[v[0]], Object::Str(_)) {
+                    return bad(format!("view key is {}, expected a str", self.objects[v[0]].a_kind()));
+                }
+                match (count(v[1]), count(v[2])) {
+                    (Ok(offset), Ok(n)) => Some(StorageView { key: v[0], offset, numel: n }),
+                    (Err(d), _) => return bad(format!("view offset is {d}, expected a non-negative int")),
+                    (_, Err(d)) => return bad(format!("view size is {d}, expected a non-negative int")),
+                }
+            }
+            Some((_, o)) => {
+                return bad(format!("view metadata is {}, expected None or a (key, offset, size) tuple", o.a_kind()))
+            }
+        };
+        Made::New(Object::Storage(Storage { key: t[2], dtype, numel, view }))
     }
 }
 
@@ -1186,7 +1308,7 @@ enum RebuildError {
 fn describe_int(o: &Object) -> String {
     match o {
         Object::Int(v) => v.to_string(),
-        Object::BigInt => "an integer outside the 64-bit range".to_string(),
+        Object::BigInt(_) => "an integer outside the 64-bit range".to_string(),
         o => o.a_kind(),
     }
 }
@@ -1215,7 +1337,16 @@ fn str_or_bytes(b: Vec<u8>) -> Object {
     }
 }
 
-/// A decimal integer (protocol 0 INT/LONG text); out-of-range values become BigInt.
+/// An int object: [`Object::Int`] in the i64 range, else [`Object::BigInt`] with the value
+/// when it is known (`None`: beyond 128 bits).
+fn int_object(v: Option<i128>) -> Object {
+    match v {
+        Some(v) => i64::try_from(v).map(Object::Int).unwrap_or(Object::BigInt(Some(v))),
+        None => Object::BigInt(None),
+    }
+}
+
+/// A decimal integer (protocol 0 INT/LONG text).
 fn parse_int(t: &[u8]) -> R<Object> {
     let (neg, digits) = match t.first() {
         Some(b'-') => (true, &t[1..]),
@@ -1225,15 +1356,15 @@ fn parse_int(t: &[u8]) -> R<Object> {
     if digits.is_empty() || !digits.iter().all(u8::is_ascii_digit) {
         return Err(format!("{} is not a decimal integer", quoted(&String::from_utf8_lossy(t), 40)));
     }
-    let mut v: i128 = 0;
+    let mut v: Option<i128> = Some(0);
     for &d in digits {
-        v = v * 10 + (d - b'0') as i128;
-        if v > i64::MAX as i128 + 1 {
-            return Ok(Object::BigInt);
+        v = v.and_then(|v| v.checked_mul(10)).and_then(|v| v.checked_add((d - b'0') as i128));
+        if v.is_none() {
+            break;
         }
     }
-    let v = if neg { -v } else { v };
-    Ok(i64::try_from(v).map(Object::Int).unwrap_or(Object::BigInt))
+    // A non-negative i128 always negates.
+    Ok(int_object(if neg { v.map(|v| -v) } else { v }))
 }
 
 fn parse_index(line: &[u8]) -> R<u64> {
@@ -1249,18 +1380,18 @@ fn int_from_le(b: &[u8]) -> Object {
         return Object::Int(0);
     }
     let neg = b[b.len() - 1] & 0x80 != 0;
-    // Strip sign-extension bytes; what remains must fit in 8 bytes.
+    // Strip sign-extension bytes; what remains must fit in 16 bytes to keep the value.
     let fill = if neg { 0xFF } else { 0x00 };
     let mut n = b.len();
     while n > 1 && b[n - 1] == fill && (b[n - 2] & 0x80 != 0) == neg {
         n -= 1;
     }
-    if n > 8 {
-        return Object::BigInt;
+    if n > 16 {
+        return Object::BigInt(None);
     }
-    let mut a = [fill; 8];
+    let mut a = [fill; 16];
     a[..n].copy_from_slice(&b[..n]);
-    Object::Int(i64::from_le_bytes(a))
+    int_object(Some(i128::from_le_bytes(a)))
 }
 
 /// STRING's argument: a Python bytes repr between matching quotes.
@@ -1385,7 +1516,7 @@ mod tests {
     }
 
     fn unpickle(data: &[u8], source: &str) -> Result<Pickle> {
-        unpickle_in(data, source, "pickle")
+        unpickle_in(data, source, "pickle", Format::Zip)
     }
 
     /// A pickle assembler for hand-made (and hostile) pickles.
@@ -1426,7 +1557,7 @@ mod tests {
             Object::None => json!({"none": true}),
             Object::Bool(b) => json!({"bool": b}),
             Object::Int(v) => json!({"int": v.to_string()}),
-            Object::BigInt => json!({"bigint": true}),
+            Object::BigInt(_) => json!({"bigint": true}),
             Object::Float(f) => json!({"float": format!("{:016x}", f.to_bits())}),
             Object::Str(s) => json!({"str": s}),
             Object::Bytes(b) => {
@@ -1468,6 +1599,96 @@ mod tests {
             // Linear memory: never more objects than twice the input (plus a constant).
             assert!(p.objects.len() <= 2 * data.len() + 64);
         }
+    }
+
+    #[test]
+    fn big_ints_keep_their_value_up_to_128_bits() {
+        // Python's pickles of the legacy magic number with protocols 0 and 2.
+        let magic = 0x1950_a86a_20f9_469c_fc6c_i128;
+        let p = unpickle(b"L119547037146038801333356L\n.", "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::BigInt(Some(magic)));
+        let p = unpickle(b"\x80\x02\x8a\x0a\x6c\xfc\x9c\x46\xf9\x20\x6a\xa8\x50\x19.", "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::BigInt(Some(magic)));
+        assert_eq!(p.end(), 15);
+        // -(2**100) (LONG1, 13 bytes), and 2**200 beyond 128 bits, as text and binary.
+        let p = unpickle(b"\x80\x02\x8a\x0d\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\xf0.", "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::BigInt(Some(-(1i128 << 100))));
+        let text = format!("L{}L\n.", "1".repeat(61));
+        let p = unpickle(text.as_bytes(), "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::BigInt(None));
+        let mut long4 = b"\x80\x02\x8b\x1a\x00\x00\x00".to_vec();
+        long4.extend([0u8; 25]);
+        long4.extend([1u8, b'.']);
+        let p = unpickle(&long4, "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::BigInt(None));
+        // In range: still Int, whatever the encoding width.
+        let p = unpickle(b"\x80\x02\x8a\x0a\xff\xff\xff\xff\xff\xff\xff\xff\xff\xff.", "t").unwrap();
+        assert_eq!(p.get(p.root()), &Object::Int(-1));
+    }
+
+    #[test]
+    fn python2_ordered_dict_items_are_copied() {
+        let global = |p: P| {
+            let mut p = p.op(b'c');
+            p.0.extend_from_slice(b"collections\nOrderedDict\n");
+            p
+        };
+        // OrderedDict([['a', 1], ('b', 2)]); the items list is changed afterwards (APPEND), which
+        // the dict must not see.
+        let p = global(P::new()).put(0).op(b']').put(1).mark().mark().s("a").op(b'K').op(1).op(b'l');
+        let p = p.s("b").op(b'K').op(2).op(0x86).op(b'e').op(0x85).op(b'R').put(2).op(b'0');
+        let pkl = p.get(1).mark().s("c").op(b'K').op(3).op(b'l').op(b'a').op(b'0').get(2).stop();
+        let r = unpickle(&pkl, "t").unwrap();
+        let Object::Dict(entries) = r.get(r.root()) else { panic!("{:?}", r.get(r.root())) };
+        let keys: Vec<_> = entries.iter().map(|&(k, _)| r.as_str(k).unwrap()).collect();
+        assert_eq!(keys, ["a", "b"]);
+        assert_eq!(r.get(entries[1].1), &Object::Int(2));
+        // OrderedDict({...}) copies a dict's entries; anything else stays opaque.
+        let pkl = global(P::new()).op(b'}').mark().s("x").op(b'N').op(b'u').op(0x85).op(b'R').stop();
+        let r = unpickle(&pkl, "t").unwrap();
+        assert!(matches!(r.get(r.root()), Object::Dict(e) if e.len() == 1));
+        // OrderedDict([1]), OrderedDict([[1, 2, 3]]), OrderedDict(5).
+        for arg in [&b"](K\x01e\x85"[..], b"]((K\x01K\x02K\x03le\x85", b"K\x05\x85"] {
+            let pkl = global(P::new()).0.into_iter().chain(arg.iter().copied()).chain(*b"R.").collect::<Vec<u8>>();
+            let r = unpickle(&pkl, "t").unwrap();
+            assert!(matches!(r.get(r.root()), Object::Opaque { .. }), "{:?}", r.get(r.root()));
+        }
+    }
+
+    #[test]
+    fn persistent_ids_follow_the_format() {
+        // ('storage', torch.FloatStorage, 'k', 'cpu', 6[, view]) and ('module', cls, file, src).
+        let pid = |fields: &[u8]| {
+            let mut v =
+                b"\x80\x02(X\x07\x00\x00\x00storagectorch\nFloatStorage\nX\x01\x00\x00\x00kX\x03\x00\x00\x00cpuK\x06"
+                    .to_vec();
+            v.extend_from_slice(fields);
+            v.extend_from_slice(b"tQ.");
+            v
+        };
+        let zip = unpickle_in(&pid(b""), "t", "p", Format::Zip).unwrap();
+        assert!(matches!(zip.get(zip.root()), Object::Storage(Storage { numel: 6, view: None, .. })));
+        let legacy = unpickle_in(&pid(b""), "t", "p", Format::Legacy).unwrap();
+        assert!(
+            matches!(legacy.get(legacy.root()), Object::Invalid(m) if m.contains("has 5 fields, expected 6 in a legacy"))
+        );
+        let legacy = unpickle_in(&pid(b"N"), "t", "p", Format::Legacy).unwrap();
+        assert!(matches!(legacy.get(legacy.root()), Object::Storage(Storage { view: None, .. })));
+        let zip = unpickle_in(&pid(b"N"), "t", "p", Format::Zip).unwrap();
+        assert!(matches!(zip.get(zip.root()), Object::Invalid(m) if m.contains("has 6 fields, expected 5 in a zip")));
+        let v = unpickle_in(&pid(b"(X\x01\x00\x00\x00vK\x02K\x03t"), "t", "p", Format::Legacy).unwrap();
+        let Object::Storage(Storage { view: Some(view), .. }) = v.get(v.root()) else {
+            panic!("{:?}", v.get(v.root()))
+        };
+        assert_eq!((v.as_str(view.key), view.offset, view.numel), (Some("v"), 2, 3));
+        let bad = unpickle_in(&pid(b"(X\x01\x00\x00\x00vJ\xff\xff\xff\xffK\x03t"), "t", "p", Format::Legacy).unwrap();
+        assert!(matches!(bad.get(bad.root()), Object::Invalid(m) if m.contains("view offset is -1")));
+        // A module class saved with a whole module stands for the class global.
+        let module = b"\x80\x02(X\x06\x00\x00\x00modulectorch.nn\nLinear\nX\x01\x00\x00\x00fX\x01\x00\x00\x00stQ.";
+        let m = unpickle_in(module, "t", "p", Format::Legacy).unwrap();
+        assert_eq!(global_name(&m.objects, m.root()), Some(("torch.nn", "Linear")));
+        let m = unpickle_in(module, "t", "p", Format::Zip).unwrap();
+        assert!(matches!(m.get(m.root()), Object::Invalid(_)));
     }
 
     /// The unpickler half of tests/weights_torch.rs `deeply_nested_pickles`.
