@@ -15,6 +15,7 @@ if [ -n "${OPENGLUE_SRC:-}" ]; then
   cross=(--openglue-src "$OPENGLUE_SRC")
 fi
 "$PY" scripts/make_torch_io_fixtures.py
+"$PY" scripts/make_torch_legacy_fixtures.py
 "$PY" scripts/make_matcher_fixtures.py "${cross[@]}"
 "$PY" scripts/make_matcher_layer_fixtures.py
 "$PY" scripts/make_sift_fixtures.py
