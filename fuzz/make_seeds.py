@@ -108,6 +108,9 @@ def main():
     for f in sorted((ROOT / "fixtures/weights/torch_io").iterdir()):
         if f.suffix in (".pth", ".ckpt"):
             out("torch_checkpoint", f.name, f.read_bytes())
+    # ... and legacy-format (non-zip) files, 0.6-3 KB; not whole_module.pth, which is refused.
+    for name in ("plain.pth", "old_style.pth", "storage_views.pth", "model_state_dict.pth.tar"):
+        out("torch_checkpoint", "legacy_" + name, (ROOT / "fixtures/weights/torch_legacy" / name).read_bytes())
 
     # safetensors_weights: small matchers with and without a stored config, and other dtypes.
     softmax = config(4, 1, 2, "softmax", True, "scale", [2])
