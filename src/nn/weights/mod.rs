@@ -1,5 +1,6 @@
 //! Reading model weights: safetensors (optionally with a stored [`MatcherConfig`]), and PyTorch
-//! checkpoints — Lightning `.ckpt` and plain `.pth` state dicts — through a safe pickle reader.
+//! checkpoints — Lightning `.ckpt` and plain `.pth` state dicts, zip or legacy format — through a
+//! safe pickle reader.
 
 pub mod random;
 
@@ -25,12 +26,13 @@ pub struct LoadedWeights {
 /// The prefix OpenGlue's Lightning module puts before the matcher's keys.
 pub const LIGHTNING_PREFIX: &str = "superglue.";
 
-/// Reads weights from memory, telling the format from the bytes: safetensors, or a torch zip
-/// archive (Lightning `.ckpt`: its `state_dict`, keys with the `superglue.` prefix; `.pth`: a plain
-/// state dict). Keys under `superglue.` are kept with the prefix removed and all other keys are
-/// dropped when any key has that prefix.
+/// Reads weights from memory, telling the format from the bytes: safetensors, or a torch
+/// checkpoint, zip or legacy (Lightning `.ckpt`: its `state_dict`, keys with the `superglue.`
+/// prefix; `.pth`: a plain state dict; see [`torch::read_torch_checkpoint`]). Keys under
+/// `superglue.` are kept with the prefix removed and all other keys are dropped when any key has
+/// that prefix.
 pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
-    let (sd, config) = if torch::is_zip(bytes) {
+    let (sd, config) = if torch::is_zip(bytes) || torch::is_legacy_torch(bytes) {
         (torch::read_torch_checkpoint(bytes, source)?, None)
     } else if looks_like_safetensors(bytes) {
         let c = read_safetensors(bytes, source)?;
@@ -42,15 +44,12 @@ pub fn load_weights(bytes: &[u8], source: &str) -> Result<LoadedWeights> {
     } else if bytes.is_empty() {
         return Err(Error::format(source, "the weights file is empty"));
     } else if bytes[0] == 0x80 {
-        return Err(Error::format(
-            source,
-            "this looks like a legacy (pre-1.6, non-zip) torch.save file; re-save it with a current PyTorch \
-             (torch.save(torch.load(f), f)) or convert it to safetensors",
-        ));
+        // It starts like a pickle: the torch reader's error says what is wrong with it.
+        (torch::read_torch_checkpoint(bytes, source)?, None)
     } else {
         return Err(Error::format(
             source,
-            "unrecognised weights format: expected safetensors or a PyTorch zip checkpoint (.ckpt/.pth)",
+            "unrecognised weights format: expected safetensors or a PyTorch checkpoint (.ckpt/.pth)",
         ));
     };
     let sd =
@@ -111,6 +110,16 @@ mod tests {
         let json = e.source().and_then(|s| s.downcast_ref::<serde_json::Error>()).expect("a serde_json::Error source");
         assert!(json.is_eof(), "{json}");
         assert!(text.ends_with(&json.to_string()), "{text}");
+    }
+
+    #[test]
+    fn legacy_torch_files_are_recognised() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/weights/torch_legacy/batchnorm.pth");
+        let w = load_weights(&std::fs::read(path).unwrap(), "bn.pth").unwrap();
+        assert_eq!(w.state_dict.expect("1.num_batches_tracked", &[]).unwrap().data, vec![3.0]);
+        // A pickle that is not a torch.save file gets the torch reader's explanation.
+        let e = load_weights(b"\x80\x02}q\x00.", "p.pkl").unwrap_err().to_string();
+        assert!(e.contains("nor a legacy torch.save file (its first pickle holds a dict"), "{e}");
     }
 
     #[test]
