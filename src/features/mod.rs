@@ -6,6 +6,7 @@ pub mod file;
 pub mod laf;
 pub mod nms;
 pub mod sift;
+pub mod superpoint;
 
 pub use file::Features;
 pub use laf::SideInfoMethod;
