@@ -6,9 +6,10 @@
 //!
 //! Per variant and image:
 //! - the weights file is recognised (variant, descriptor width);
-//! - the score map (three 32×32 crops, and the sum, sum of squares and maximum of the whole map)
-//!   and the coarse descriptors (two 4×4 crops of all channels, sum and sum of squares) against
-//!   PyTorch's, with the worst relative errors printed;
+//! - the score map against PyTorch's: three 32×32 crops within 5e-5 relative (measured: at most
+//!   2e-5) and the sum, sum of squares and maximum of the whole map within 1e-5; the coarse
+//!   descriptors: two 4×4 crops of all channels within 1e-5 (measured: 4e-7), sum and sum of
+//!   squares; the worst errors are printed;
 //! - the keypoints (OpenGlue's 2048, and its top 256): ≥ 99% of PyTorch's reproduced within
 //!   0.1 px (in practice all, exactly, in the same order), their scores within 1e-4 relative, and
 //!   the descriptor of every 8th keypoint with cosine ≥ 0.999;
@@ -47,9 +48,9 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures")
 }
 
+/// The weights file `file` of fixtures/superpoint (legacy torch.save format, as published).
 fn weights_bytes(file: &str) -> Vec<u8> {
-    let dir = std::env::var("SP_DEV_WEIGHTS").map(PathBuf::from).unwrap_or_else(|_| fixtures().join("superpoint"));
-    std::fs::read(dir.join(file)).unwrap()
+    std::fs::read(fixtures().join("superpoint").join(file)).unwrap()
 }
 
 fn model(variant: usize) -> &'static SuperPoint<f32> {
@@ -208,7 +209,7 @@ fn dense_outputs_and_features_match_openglue() {
                 100.0 * top_frac,
                 100.0 * top_order
             );
-            assert!(worst < 1e-4 && stat_err < 1e-5, "{case}: score map differs ({worst:e}, {stat_err:e})");
+            assert!(worst < 5e-5 && stat_err < 1e-5, "{case}: score map differs ({worst:e}, {stat_err:e})");
             assert!(d_err < 1e-5 && dsum_err < 1e-5 && dsq_err < 1e-6, "{case}: coarse descriptors differ");
             assert!(frac >= 0.99 && top_frac >= 0.99, "{case}: {frac} / {top_frac} of the keypoints reproduced");
             assert!(features.len().abs_diff(want_kp.len()) <= want_kp.len() / 100, "{case}: keypoint count");

@@ -36,8 +36,11 @@
 //! separately.
 //!
 //! # Cost
-//! About 58 G multiply-adds at 960×720 (conv1b alone, at full resolution, 25 G); working memory
-//! about 2 × 64 f32 values per input pixel (two full-resolution 64-channel maps).
+//! About 58 G multiply-adds at 960×720 (conv1b alone, at full resolution, 25 G). The
+//! full-resolution 64-channel maps are never stored (the first stage is computed in bands of two
+//! rows, into about `64·4·(W + 2)` values of scratch per thread), so the working memory peaks at
+//! two 64-channel half-resolution maps: about 34 values of the scalar type per input pixel (136
+//! bytes in f32, 94 MB at 960×720).
 //!
 //! [`Features`]: crate::features::Features
 

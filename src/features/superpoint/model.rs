@@ -196,10 +196,11 @@ impl<T: Real> SuperPoint<T> {
         for (i, pair) in self.encoder.chunks(2).enumerate().skip(1) {
             let mut a = Padded::zeros(pair[0].outputs, x.height, x.width);
             pair[0].forward(&x, 0, &mut a)?;
+            drop(x);
             x = if i < 3 {
                 pair[1].forward_pooled(&a)?
             } else {
-                let mut b = Padded::zeros(pair[1].outputs, x.height, x.width);
+                let mut b = Padded::zeros(pair[1].outputs, a.height, a.width);
                 pair[1].forward(&a, 0, &mut b)?;
                 b
             };
