@@ -371,7 +371,12 @@ fn loading_errors_name_the_tensor_and_the_file() {
     let mut sd = state_dict(0);
     sd.tensors.insert("conv5a.weight".into(), Tensor::new(vec![1], vec![0.0]));
     let m = text(SuperPoint::from_state_dict(&sd));
-    assert!(m.contains("unexpected tensor 'conv5a.weight'"), "{m}");
+    assert!(m.contains("unexpected tensor \"conv5a.weight\""), "{m}");
+    // Names from the file are quoted with control characters escaped.
+    let mut sd = state_dict(0);
+    sd.tensors.insert("conv1a.weight\u{1b}[2J".into(), Tensor::new(vec![1], vec![0.0]));
+    let m = text(SuperPoint::from_state_dict(&sd));
+    assert!(m.contains("unexpected tensor \"conv1a.weight\\u{1b}[2J\"") && !m.contains('\u{1b}'), "{m}");
 
     let mut sd = state_dict(0);
     sd.tensors.insert("convDb.weight".into(), Tensor::new(vec![256, 128, 1, 1], vec![0.0; 256 * 128]));
@@ -393,7 +398,13 @@ fn loading_errors_name_the_tensor_and_the_file() {
     let mut sd = state_dict(1);
     sd.tensors.insert("down3.mpconv.1.conv.9.weight".into(), Tensor::new(vec![1], vec![0.0]));
     let m = text(SuperPoint::from_state_dict(&sd));
-    assert!(m.contains("unexpected tensor 'down3.mpconv.1.conv.9.weight'"), "{m}");
+    assert!(m.contains("unexpected tensor \"down3.mpconv.1.conv.9.weight\""), "{m}");
+    // A file holding both names of one tensor is ambiguous.
+    let mut sd = state_dict(1);
+    let t = sd.tensors["inc.conv.conv.0.weight"].clone();
+    sd.tensors.insert("conv1a.weight".into(), t);
+    let m = text(SuperPoint::from_state_dict(&sd));
+    assert!(m.contains("\"conv1a.weight\" and \"inc.conv.conv.0.weight\" are both OpenGlue's"), "{m}");
 
     let m = text(SuperPoint::from_state_dict(&StateDict::new("empty.pth")));
     assert!(m.contains("empty.pth") && m.contains("not a SuperPoint state dict"), "{m}");

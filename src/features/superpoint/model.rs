@@ -42,7 +42,7 @@
 
 use std::collections::BTreeSet;
 
-use crate::core::error::{Error, Result};
+use crate::core::error::{quoted_name, Error, Result};
 use crate::core::image::GrayImage;
 use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::real::Real;
@@ -138,16 +138,30 @@ impl<T: Real> SuperPoint<T> {
     /// Loads the network from a state dict under MagicLeap's, pytorch-superpoint's or OpenGlue's
     /// batch-norm names (see the module docs).
     pub fn from_state_dict(sd: &StateDict) -> Result<SuperPoint<T>> {
-        let (sd, renamed) = if sd.contains("inc.conv.conv.0.weight") {
+        let mut names = FileNames::default();
+        let sd = if sd.contains("inc.conv.conv.0.weight") {
             let mut out = StateDict::new(sd.source.clone());
             for (k, v) in &sd.tensors {
-                out.tensors.insert(openglue_name(k), v.clone());
+                let name = openglue_name(k);
+                if let Some(other) = names.original.insert(name.clone(), k.clone()) {
+                    return Err(Error::format(
+                        &sd.source,
+                        format!(
+                            "tensors {} and {} are both OpenGlue's {} after renaming",
+                            quoted_name(&other),
+                            quoted_name(k),
+                            quoted_name(&name)
+                        ),
+                    ));
+                }
+                out.tensors.insert(name, v.clone());
             }
-            (out, true)
+            names.renamed = true;
+            out
         } else if sd.contains("conv1a.weight") {
-            (sd.clone(), false)
+            sd.clone()
         } else {
-            let first: Vec<&str> = sd.tensors.keys().take(3).map(|k| k.as_str()).collect();
+            let first: Vec<String> = sd.tensors.keys().take(3).map(|k| quoted_name(k)).collect();
             return Err(Error::format(
                 &sd.source,
                 format!(
@@ -159,12 +173,12 @@ impl<T: Real> SuperPoint<T> {
                 ),
             ));
         };
-        let variant = if renamed || sd.tensors.keys().any(|k| k.starts_with("bn")) {
+        let variant = if names.renamed || sd.tensors.keys().any(|k| k.starts_with("bn")) {
             SuperPointVariant::BatchNorm
         } else {
             SuperPointVariant::MagicLeap
         };
-        load(&sd, variant).map_err(|e| if renamed { file_names(e) } else { e })
+        load(&sd, variant, &names).map_err(|e| names.in_errors(e))
     }
 
     /// The variant the weights were recognised as.
@@ -223,31 +237,52 @@ fn openglue_name(key: &str) -> String {
     PYTORCH_SUPERPOINT_RENAMES.iter().fold(key.to_string(), |k, (from, to)| k.replace(from, to))
 }
 
-/// The name in a pytorch-superpoint file of an OpenGlue tensor name.
-fn file_name(key: &str) -> String {
-    PYTORCH_SUPERPOINT_RENAMES.iter().rev().fold(key.to_string(), |k, (from, to)| k.replace(to, from))
+/// How the file names the tensors, for error messages.
+#[derive(Default)]
+struct FileNames {
+    /// Whether the file's names were renamed to OpenGlue's.
+    renamed: bool,
+    /// The file's name of each renamed tensor, by OpenGlue's name.
+    original: std::collections::BTreeMap<String, String>,
 }
 
-/// `e` with OpenGlue's tensor names replaced by the file's (pytorch-superpoint) names.
-fn file_names(e: Error) -> Error {
-    match e {
-        Error::MissingTensor { source, key } => Error::MissingTensor { source, key: file_name(&key) },
-        Error::Shape { source, key, expected, found } => Error::Shape { source, key: file_name(&key), expected, found },
-        Error::Format { source, message } => {
-            // Tensor names appear in single quotes.
-            let message = message
-                .split('\'')
-                .enumerate()
-                .map(|(i, part)| if i % 2 == 1 { file_name(part) } else { part.to_string() })
-                .collect::<Vec<_>>()
-                .join("'");
-            Error::Format { source, message }
+impl FileNames {
+    /// The file's name of the tensor OpenGlue calls `key` (for a tensor the file lacks: the name
+    /// pytorch-superpoint gives it).
+    fn file_key(&self, key: &str) -> String {
+        if !self.renamed {
+            return key.to_string();
         }
-        other => other,
+        self.original.get(key).cloned().unwrap_or_else(|| {
+            PYTORCH_SUPERPOINT_RENAMES.iter().rev().fold(key.to_string(), |k, (from, to)| k.replace(to, from))
+        })
+    }
+
+    /// `e` with the tensors named as the file names them.
+    fn in_errors(&self, e: Error) -> Error {
+        if !self.renamed {
+            return e;
+        }
+        match e {
+            Error::MissingTensor { source, key } => Error::MissingTensor { source, key: self.file_key(&key) },
+            Error::Shape { source, key, expected, found } => {
+                Error::Shape { source, key: self.file_key(&key), expected, found }
+            }
+            // The layers' loaders start their messages with "tensor '<name>'".
+            Error::Format { source, message } => {
+                match message.strip_prefix("tensor '").and_then(|r| r.split_once('\'')) {
+                    Some((key, rest)) => {
+                        Error::Format { source, message: format!("tensor '{}'{rest}", self.file_key(key)) }
+                    }
+                    None => Error::Format { source, message },
+                }
+            }
+            other => other,
+        }
     }
 }
 
-fn load<T: Real>(sd: &StateDict, variant: SuperPointVariant) -> Result<SuperPoint<T>> {
+fn load<T: Real>(sd: &StateDict, variant: SuperPointVariant, names: &FileNames) -> Result<SuperPoint<T>> {
     let bn = variant == SuperPointVariant::BatchNorm;
     let db = sd.require("convDb.weight")?;
     let d = match db.shape.as_slice() {
@@ -283,10 +318,13 @@ fn load<T: Real>(sd: &StateDict, variant: SuperPointVariant) -> Result<SuperPoin
     let (db, ndb) = (conv("convDb", HIDDEN, d, 1)?, norm("bnDb", d)?);
     let expected = expected_keys(bn);
     if let Some(extra) = sd.tensors.keys().find(|k| !expected.contains(k.as_str())) {
+        // Named here as the file names it (and quoted: it comes from the file), so that
+        // `FileNames::in_errors` leaves it alone.
         return Err(Error::format(
             &sd.source,
             format!(
-                "unexpected tensor '{extra}' for a {} SuperPoint (OpenGlue loads the weights strictly)",
+                "unexpected tensor {} for a {} SuperPoint (OpenGlue loads the weights strictly)",
+                quoted_name(&names.file_key(extra)),
                 if bn { "batch-norm" } else { "MagicLeap" }
             ),
         ));
