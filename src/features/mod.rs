@@ -2,6 +2,7 @@
 //! features file format, the LAF → side-information conversions of OpenGlue's positional
 //! encoder, non-maximum suppression and SIFT extraction.
 
+pub mod affnet_hardnet;
 pub mod file;
 pub mod laf;
 pub mod nms;
