@@ -22,5 +22,6 @@ fi
 "$PY" scripts/make_sift_kornia_fixtures.py
 "$PY" scripts/make_geometry_fixtures.py
 "$PY" scripts/make_superpoint_fixtures.py "${cross[@]}"
+"$PY" scripts/make_affnet_hardnet_fixtures.py "${cross[@]}"
 "$PY" scripts/make_cnn_layer_fixtures.py
 du -sh fixtures
