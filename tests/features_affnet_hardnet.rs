@@ -347,7 +347,8 @@ fn loading_errors_name_the_key_and_the_file() {
 }
 
 /// Stage timings on the image `$AFFNET_HARDNET_BENCH_IMAGE` (run with `--ignored --nocapture`;
-/// `RAYON_NUM_THREADS` sets the threads).
+/// `RAYON_NUM_THREADS` sets the threads); scripts/bench_affnet_hardnet.py runs it next to the
+/// PyTorch reference. Without the variable it does nothing.
 #[test]
 #[ignore]
 fn timing() {

@@ -65,6 +65,7 @@ impl Kernel {
     }
 
     /// Columns per tile.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     fn nr(self) -> usize {
         match self {
             Kernel::Generic => 1,

@@ -59,8 +59,12 @@
 //!
 //! # Work and determinism
 //! The networks run on groups of [`GROUP`] patches, one group per work unit, each group as
-//! channel-major matrix products; the units are fixed by `N` alone, so the result is
-//! bit-identical for every thread count. HardNet dominates: about 39 M multiply-adds per patch.
+//! channel-major matrix products (im2col panels and packed AVX-512 or AVX2 + FMA kernels, which
+//! give the same bits; the crate's generic gemm without AVX2 and FMA); the units are fixed by `N`
+//! alone, so the result is bit-identical for every thread count. HardNet dominates: about 39 M
+//! multiply-adds per patch, 80 G for 2048 keypoints (AffNet and OriNet about 10 M each). On a
+//! 960×720 photo with 2048 keypoints and 2 threads this takes 0.87 s where OpenGlue's PyTorch
+//! module takes 2.5 s on the same machine (scripts/bench_affnet_hardnet.py).
 
 pub mod affnet;
 mod frames;
