@@ -25,9 +25,10 @@ Weights: random, seeded, written first to fixtures/affnet_hardnet/weights/ under
 `load_state_dict_from_url` caches the published files as (AffNet.pth, OriNet.pth,
 checkpoint_liberty_with_aug.pth), in the published structure ({'epoch', 'state_dict'} with the
 `features.<i>.*` keys of the published files and no `num_batches_tracked`) and in the legacy
-(torch < 1.6, non-zip) format the published files use. OpenGlue's module then loads them through
-kornia's own loader: the directory is installed as the torch hub cache (torch.hub.set_dir) so
-`pretrained=True` finds them. Convolutions are He-normal; every BatchNorm's running statistics are
+(torch < 1.6, non-zip) format the published files use (torch.save with
+_use_new_zipfile_serialization=False, the storage keys renumbered so that reruns are
+byte-identical). OpenGlue's module then loads them through kornia's own loader: the directory is
+installed as the torch hub cache (torch.hub.set_dir) so `pretrained=True` finds them. Convolutions are He-normal; every BatchNorm's running statistics are
 set from the statistics its input actually has on the first photo's patches, then perturbed
 (mean + 0.5 sigma N(0,1), var * exp(N(0, 0.3^2))), so that ignoring or misapplying them changes
 the output; AffNet's last layer is scaled so that its outputs have a standard deviation of 0.3
@@ -59,9 +60,13 @@ Usage: $REFENV/bin/python scripts/make_affnet_hardnet_fixtures.py --openglue-src
 """
 import argparse
 import importlib.util
+import io
 import math
 import os
+import pickle
+import pickletools
 import shutil
+import struct
 import sys
 import tempfile
 import types
@@ -205,9 +210,54 @@ def make_weights(img, lafs, gen):
     sds["hardnet"] = sd
     WEIGHTS.mkdir(parents=True, exist_ok=True)
     for name, sd in sds.items():
-        with open(WEIGHTS / FILES[name], "wb") as f:
-            torch.save({"epoch": 1, "state_dict": sd}, f, _use_new_zipfile_serialization=False)
+        legacy_save({"epoch": 1, "state_dict": sd}, WEIGHTS / FILES[name])
     return sds
+
+
+def legacy_save(obj, path):
+    """torch.save(obj, _use_new_zipfile_serialization=False), byte-identical on rerun.
+
+    The legacy format names each storage by its memory address (`str(storage._cdata)`) in the main
+    pickle and in the key list after it, then writes the storages (an 8-byte count and the bytes)
+    in the sorted order of those names. The names are replaced by decimal counters of the same
+    width in order of first appearance, and the key list and the storages rewritten in the sorted
+    order of the new names; the file loads exactly as before.
+    """
+    nbytes = {}
+    for v in obj["state_dict"].values():
+        nbytes[str(v.untyped_storage()._cdata)] = v.untyped_storage().nbytes()
+    buf = io.BytesIO()
+    torch.save(obj, buf, _use_new_zipfile_serialization=False)
+    data = buf.getvalue()
+    f = io.BytesIO(data)
+    for _ in range(3):  # magic number, protocol version, system info
+        for _ in pickletools.genops(f):
+            pass
+    main_start = f.tell()
+    order = []
+    for op, arg, _ in pickletools.genops(f):
+        if op.name == "BINUNICODE" and arg in nbytes and arg not in order:
+            order.append(arg)
+    main_end = f.tell()
+    keys = pickle.load(f)
+    data_start = f.tell()
+    assert sorted(order) == keys
+    width = len(keys[0])
+    rename = {old: str(10 ** (width - 1) + i) for i, old in enumerate(order)}
+    assert all(len(k) == width for k in keys)
+    main = data[main_start:main_end]
+    for old, new in rename.items():
+        main = main.replace(b"X" + struct.pack("<I", width) + old.encode(), b"X" + struct.pack("<I", width) + new.encode())
+    chunks, pos = {}, data_start
+    for old in keys:
+        chunks[rename[old]] = data[pos:pos + 8 + nbytes[old]]
+        pos += 8 + nbytes[old]
+    assert pos == len(data)
+    new_keys = sorted(chunks)
+    with open(path, "wb") as out:
+        out.write(data[:main_start] + main + pickle.dumps(new_keys, protocol=2) + b"".join(chunks[k] for k in new_keys))
+    back = torch.load(path, weights_only=True)
+    assert back.keys() == obj.keys() and all(torch.equal(back["state_dict"][k], v) for k, v in obj["state_dict"].items())
 
 
 def check_loaded(model, sds):
