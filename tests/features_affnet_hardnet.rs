@@ -308,6 +308,17 @@ fn state_dict(file: &str) -> StateDict {
 }
 
 #[test]
+fn fixture_weights_are_in_the_published_legacy_format() {
+    for file in [AFFNET_FILE, ORINET_FILE, HARDNET_FILE] {
+        let bytes = weight_bytes(file);
+        assert!(openglue::io::torch::is_legacy_torch(&bytes) && !openglue::io::torch::is_zip(&bytes), "{file}");
+        let sd = state_dict(file);
+        assert!(sd.tensors.keys().all(|k| k.starts_with("features.") && !k.ends_with("num_batches_tracked")));
+    }
+    assert_eq!(state_dict(HARDNET_FILE).tensors["features.19.weight"].shape, [128, 128, 8, 8]);
+}
+
+#[test]
 fn loading_errors_name_the_key_and_the_file() {
     let mut sd = state_dict(AFFNET_FILE);
     sd.tensors.remove("features.19.bias");
