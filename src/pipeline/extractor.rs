@@ -7,10 +7,15 @@
 //! *original* image: first the rotation is undone exactly, then the resize through the pixel-centre
 //! convention of OpenCV's `INTER_LINEAR`, `x₀ = (x + ½)·W₀/W − ½` (likewise `y`).
 
+use std::sync::Arc;
+
 use crate::core::error::{Error, Result};
 use crate::core::image::{resize_bilinear, GrayImage, DEFAULT_MAX_PIXELS};
+use crate::features::affnet_hardnet::{dog_affnet_hardnet, DogAffNetHardNetConfig};
 use crate::features::sift::{sift_kornia, sift_opencv, SiftKorniaConfig, SiftOpencvConfig};
+use crate::features::superpoint::{superpoint, SuperPointConfig};
 use crate::features::Features;
+use crate::pipeline::feature_weights::{missing_weights, FeatureWeights};
 
 /// A local-feature flavour: what the detector and descriptor compute.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -22,32 +27,76 @@ pub enum Flavour {
     /// kornia 0.9.2 SIFT as OpenGlue's `models/features/sift.py` configures it (DoG, NMS, top-k,
     /// RootSIFT), on grey levels / 255.
     SiftKornia,
+    /// OpenGlue's `DoGOpenCVAffNetHardNet`: the `sift-opencv` detector (NMS, top-k), then kornia's
+    /// AffNet shapes, OriNet orientations and HardNet descriptors (128-D) on grey levels / 255.
+    /// Needs [`FeatureWeights`].
+    DogAffNetHardNet,
+    /// OpenGlue's `SuperPointNet` / `SuperPointNetBn` (the variant is the weights'): heat-map NMS,
+    /// border removal, threshold, top-k, bilinearly sampled L2-normalised descriptors, on grey
+    /// levels / 255. Its keypoints carry no affine frame. Needs [`FeatureWeights`].
+    SuperPoint,
+}
+
+/// What local frame a flavour's keypoints carry, which decides the side information a matcher
+/// may be trained on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LocalFrames {
+    /// None: OpenGlue gives each keypoint the identity frame (scale 1, orientation 0).
+    None,
+    /// Scale and orientation (SIFT).
+    Similarity,
+    /// A full affine shape (AffNet).
+    Affine,
 }
 
 impl Flavour {
     /// Every flavour, in the order the CLI lists them.
-    pub const ALL: [Flavour; 2] = [Flavour::SiftOpencv, Flavour::SiftKornia];
+    pub const ALL: [Flavour; 4] =
+        [Flavour::SiftOpencv, Flavour::SiftKornia, Flavour::DogAffNetHardNet, Flavour::SuperPoint];
 
-    /// The flavour's name on the command line and in outputs (`sift-opencv`, `sift-kornia`).
+    /// The flavour's name on the command line and in outputs (`sift-opencv`, `sift-kornia`,
+    /// `dog-affnet-hardnet`, `superpoint`).
     pub fn name(self) -> &'static str {
         match self {
             Flavour::SiftOpencv => "sift-opencv",
             Flavour::SiftKornia => "sift-kornia",
+            Flavour::DogAffNetHardNet => "dog-affnet-hardnet",
+            Flavour::SuperPoint => "superpoint",
+        }
+    }
+
+    /// True for the flavours that need [`FeatureWeights`].
+    pub fn is_learned(self) -> bool {
+        matches!(self, Flavour::DogAffNetHardNet | Flavour::SuperPoint)
+    }
+
+    /// The local frames its keypoints carry.
+    pub fn frames(self) -> LocalFrames {
+        match self {
+            Flavour::SiftOpencv | Flavour::SiftKornia => LocalFrames::Similarity,
+            Flavour::DogAffNetHardNet => LocalFrames::Affine,
+            Flavour::SuperPoint => LocalFrames::None,
         }
     }
 
     /// The flavour called `name` (also accepts `_` for `-`).
     pub fn from_name(name: &str) -> Result<Flavour> {
         let wanted = name.replace('_', "-");
-        Flavour::ALL
-            .into_iter()
-            .find(|f| f.name() == wanted)
-            .ok_or_else(|| Error::invalid("feature flavour", format!("'{name}', expected sift-opencv or sift-kornia")))
+        Flavour::ALL.into_iter().find(|f| f.name() == wanted).ok_or_else(|| {
+            Error::invalid(
+                "feature flavour",
+                format!("'{name}', expected sift-opencv, sift-kornia, dog-affnet-hardnet or superpoint"),
+            )
+        })
     }
 
-    /// Descriptor width `D` of the flavour.
+    /// Descriptor width `D` of the flavour; for SuperPoint that of the published weights (256),
+    /// [`ExtractSettings::descriptor_dim`] gives the loaded weights'.
     pub fn descriptor_dim(self) -> usize {
-        128
+        match self {
+            Flavour::SuperPoint => 256,
+            _ => 128,
+        }
     }
 }
 
@@ -77,6 +126,8 @@ pub struct ExtractSettings {
     pub resize: Option<(usize, usize)>,
     /// Refuse images, and resize targets, with more pixels than this.
     pub max_pixels: u64,
+    /// The weights of a learned flavour (`dog-affnet-hardnet`, `superpoint`); `None` for SIFT.
+    pub feature_weights: Option<Arc<FeatureWeights>>,
 }
 
 impl Default for ExtractSettings {
@@ -88,20 +139,37 @@ impl Default for ExtractSettings {
             nms_diameter: 9.0,
             resize: None,
             max_pixels: DEFAULT_MAX_PIXELS,
+            feature_weights: None,
         }
     }
 }
 
 impl ExtractSettings {
     /// The settings that change the features, as JSON (the CLI's cache key and outputs' record).
+    /// SIFT flavours record `"rootsift": true`; learned ones the weights' hash under
+    /// `"feature_weights_fnv1a64"` (so the cache key changes with the weights).
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({
+        let mut v = serde_json::json!({
             "features": self.flavour.name(),
             "max_keypoints": self.max_keypoints,
             "nms_diameter": self.nms_diameter,
             "resize": match self.resize { Some((w, h)) => format!("{w}x{h}"), None => "original".into() },
-            "rootsift": true,
-        })
+        });
+        if !self.flavour.is_learned() {
+            v["rootsift"] = true.into();
+        }
+        if let Some(w) = &self.feature_weights {
+            v["feature_weights_fnv1a64"] = format!("{:016x}", w.fnv1a64()).into();
+        }
+        v
+    }
+
+    /// Descriptor width `D` of the features: the loaded weights' when there are any.
+    pub fn descriptor_dim(&self) -> usize {
+        match &self.feature_weights {
+            Some(w) => w.descriptor_dim(),
+            None => self.flavour.descriptor_dim(),
+        }
     }
 }
 
@@ -177,6 +245,19 @@ impl Extractor {
                 "--nms-diameter",
                 format!("{}, expected a finite number", settings.nms_diameter),
             ));
+        }
+        match (&settings.feature_weights, settings.flavour.is_learned()) {
+            (None, true) => return Err(missing_weights(settings.flavour)),
+            (Some(w), _) if w.flavour() != settings.flavour => {
+                return Err(Error::Config(format!(
+                    "--feature-weights {} are {} weights, but --features is {}{}",
+                    w.name(),
+                    w.flavour().name(),
+                    settings.flavour.name(),
+                    if settings.flavour.is_learned() { "" } else { ", which takes no weights" }
+                )))
+            }
+            _ => {}
         }
         if let Some((w, h)) = settings.resize {
             if (w as u64).saturating_mul(h as u64) > settings.max_pixels {
@@ -257,6 +338,28 @@ impl Extractor {
                 let config =
                     SiftKorniaConfig { max_keypoints: settings.max_keypoints, nms_diameter: nms, rootsift: true };
                 sift_kornia(&img, &config)?
+            }
+            Flavour::DogAffNetHardNet => {
+                let model = settings.feature_weights.as_ref().and_then(|w| w.dog_affnet_hardnet_model());
+                let model = model.ok_or_else(|| missing_weights(settings.flavour))?;
+                let max_keypoints =
+                    if settings.max_keypoints == 0 { MAX_KEYPOINTS + 1 } else { settings.max_keypoints };
+                let config = DogAffNetHardNetConfig { max_keypoints, nms_diameter: settings.nms_diameter };
+                dog_affnet_hardnet(&img, model, &config)?
+            }
+            Flavour::SuperPoint => {
+                let model = settings.feature_weights.as_ref().and_then(|w| w.superpoint_model());
+                let model = model.ok_or_else(|| missing_weights(settings.flavour))?;
+                // OpenGlue's NMS window is the `nms_kernel` of its config; here the rounded
+                // diameter (9 by default, OpenGlue's value); a window of 1 suppresses nothing.
+                let nms_kernel = if settings.nms_diameter >= 1.0 {
+                    (settings.nms_diameter.round() as usize).min(1 << 16)
+                } else {
+                    1
+                };
+                let config =
+                    SuperPointConfig { max_keypoints: settings.max_keypoints, nms_kernel, ..Default::default() };
+                superpoint(&img, model, &config)?
             }
         };
         if features.len() > MAX_KEYPOINTS {

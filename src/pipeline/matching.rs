@@ -8,7 +8,7 @@ use crate::geometry::linalg::Mat3;
 use crate::geometry::magsac::{self, MagsacConfig, ModelKind};
 use crate::geometry::solvers::Point;
 use crate::nn::{ConfigHints, OpenGlue};
-use crate::pipeline::extractor::{ExtractSettings, Flavour, ImageFeatures};
+use crate::pipeline::extractor::{ExtractSettings, ImageFeatures, LocalFrames};
 
 /// The default model's weights (D = 128, 6 stages, 4 heads, softmax attention, `scale_rotation`
 /// side information, residual; its configuration is stored in the file's metadata). See
@@ -247,12 +247,14 @@ impl Matcher {
         self.weights_fnv1a64
     }
 
-    /// Checks that the model was built for features of `flavour` (descriptor width, side
-    /// information), so that a model that does not fit fails before any image work.
-    pub fn check_fits(&self, flavour: Flavour) -> Result<()> {
+    /// Checks that the model was built for the features `extract` computes (descriptor width, side
+    /// information against the flavour's [`LocalFrames`]), so that a model that does not fit fails
+    /// before any image work.
+    pub fn check_fits(&self, extract: &ExtractSettings) -> Result<()> {
         let c = &self.model.config;
+        let flavour = extract.flavour;
         let mut problems = Vec::new();
-        let d = flavour.descriptor_dim();
+        let d = extract.descriptor_dim();
         if c.descriptor_dim != d {
             problems.push(format!(
                 "it expects descriptors of width D = {}, but {} descriptors have width {d}",
@@ -260,12 +262,21 @@ impl Matcher {
                 flavour.name()
             ));
         }
-        if c.side_info == SideInfoMethod::Affine {
-            problems.push(format!(
+        match (flavour.frames(), c.side_info) {
+            (_, SideInfoMethod::None) | (LocalFrames::Affine, _) => {}
+            (LocalFrames::Similarity, SideInfoMethod::Affine) => problems.push(format!(
                 "its side information is 'affine' (full affine shapes), but {} keypoints have similarity frames \
                  (scale and orientation only); expected none, scale, rotation or scale_rotation",
                 flavour.name()
-            ));
+            )),
+            (LocalFrames::Similarity, _) => {}
+            (LocalFrames::None, side) => problems.push(format!(
+                "its side information is '{}', but {} keypoints carry no affine frame (each gets the identity \
+                 frame, scale 1 and orientation 0, so that input would be constant); expected a model trained \
+                 with side information 'none'",
+                side.name(),
+                flavour.name()
+            )),
         }
         if problems.is_empty() {
             Ok(())

@@ -16,11 +16,13 @@
 pub mod correspondences;
 pub mod evaluation;
 mod extractor;
+mod feature_weights;
 mod matching;
 pub mod pairs;
 
 pub use correspondences::{batch_lines, parse_batch_line, parse_correspondences_csv, BatchProblem};
-pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures, MAX_KEYPOINTS};
+pub use extractor::{ExtractSettings, Extractor, Flavour, ImageFeatures, LocalFrames, MAX_KEYPOINTS};
+pub use feature_weights::{weights_source, FeatureWeights, DOG_AFFNET_HARDNET_FILES};
 #[cfg(feature = "default-model")]
 pub use matching::DEFAULT_MODEL;
 pub use matching::{

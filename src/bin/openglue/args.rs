@@ -3,7 +3,12 @@
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use openglue::core::image::DEFAULT_MAX_PIXELS;
-use openglue::pipeline::{self, ExtractSettings, Extractor, Flavour, Matcher};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use openglue::pipeline::{
+    self, ExtractSettings, Extractor, FeatureWeights, Flavour, Matcher, DOG_AFFNET_HARDNET_FILES,
+};
 use openglue::{Error, ModelKind};
 
 /// `--features`: the flavour names, listed in `--help`.
@@ -79,6 +84,11 @@ pub struct PipelineArgs {
     /// Feature flavour.
     #[arg(long, value_parser = flavour_parser(), default_value = "sift-opencv")]
     pub features: Flavour,
+    /// Weights of a learned flavour: for superpoint a superpoint_v1.pth or pytorch-superpoint
+    /// .pth.tar file; for dog-affnet-hardnet a folder holding AffNet.pth, OriNet.pth and
+    /// checkpoint_liberty_with_aug.pth (such as torch hub's checkpoints folder).
+    #[arg(long)]
+    pub feature_weights: Option<PathBuf>,
     /// Keep at most N keypoints per image, the strongest by response (0 = all).
     #[arg(long, default_value_t = 2048)]
     pub max_keypoints: usize,
@@ -104,7 +114,7 @@ pub struct PipelineArgs {
 }
 
 impl PipelineArgs {
-    /// The extraction flags as an extractor (checked).
+    /// The extraction flags as an extractor (checked; `--feature-weights` loaded).
     pub fn extractor(&self) -> Result<Extractor, Error> {
         Extractor::new(ExtractSettings {
             flavour: self.features,
@@ -112,12 +122,13 @@ impl PipelineArgs {
             nms_diameter: self.nms_diameter,
             resize: self.resize.0,
             max_pixels: self.max_pixels,
+            feature_weights: load_feature_weights(self.features, self.feature_weights.as_deref())?,
         })
     }
 
-    /// Loads `--weights` (or the embedded model) and checks that it fits the features, so that a
-    /// model that does not fit fails before any image work.
-    pub fn matcher(&self) -> Result<Matcher, Error> {
+    /// Loads `--weights` (or the embedded model) and checks that it fits the features `extract`
+    /// computes, so that a model that does not fit fails before any image work.
+    pub fn matcher(&self, extract: &ExtractSettings) -> Result<Matcher, Error> {
         let matcher = match &self.weights {
             Some(p) => Matcher::from_bytes(
                 &crate::common::read(p, crate::common::WEIGHTS)?,
@@ -126,9 +137,80 @@ impl PipelineArgs {
             )?,
             None => Matcher::default_model(self.match_threshold)?,
         };
-        matcher.check_fits(self.features)?;
+        matcher.check_fits(extract)?;
         Ok(matcher)
     }
+}
+
+/// The files `--feature-weights` names for `flavour` (inputs that outputs must never replace).
+pub fn feature_weight_files(flavour: Flavour, path: Option<&Path>) -> Vec<PathBuf> {
+    match (flavour, path) {
+        (Flavour::DogAffNetHardNet, Some(dir)) => DOG_AFFNET_HARDNET_FILES.iter().map(|f| dir.join(f)).collect(),
+        (_, Some(p)) => vec![p.to_path_buf()],
+        (_, None) => Vec::new(),
+    }
+}
+
+/// Reads and loads `--feature-weights` for `flavour`: `None` for SIFT without the flag; an error
+/// for SIFT with it (the library says so), and for a learned flavour whose path is of the wrong
+/// kind or misses a file.
+pub fn load_feature_weights(flavour: Flavour, path: Option<&Path>) -> Result<Option<Arc<FeatureWeights>>, Error> {
+    let Some(path) = path else { return Ok(None) };
+    let name = path.display().to_string();
+    let weights = match flavour {
+        Flavour::SuperPoint => {
+            if path.is_dir() {
+                return Err(Error::Io {
+                    path: name,
+                    message: "is a folder; --features superpoint takes the weights file (superpoint_v1.pth or a \
+                              pytorch-superpoint .pth.tar)"
+                        .into(),
+                });
+            }
+            FeatureWeights::superpoint(&crate::common::read(path, crate::common::WEIGHTS)?, &name)?
+        }
+        Flavour::DogAffNetHardNet => {
+            if !path.is_dir() {
+                return Err(Error::Io {
+                    path: name,
+                    message: format!(
+                        "is not a folder; --features dog-affnet-hardnet takes the folder holding {}",
+                        DOG_AFFNET_HARDNET_FILES.join(", ")
+                    ),
+                });
+            }
+            let files = feature_weight_files(flavour, Some(path));
+            let missing: Vec<&str> =
+                DOG_AFFNET_HARDNET_FILES.iter().zip(&files).filter(|(_, p)| !p.exists()).map(|(n, _)| *n).collect();
+            if !missing.is_empty() {
+                return Err(Error::Io {
+                    path: name,
+                    message: format!(
+                        "has no {}; expected kornia's published {} ({})",
+                        missing.join(", "),
+                        DOG_AFFNET_HARDNET_FILES.join(", "),
+                        pipeline::weights_source(flavour)
+                    ),
+                });
+            }
+            let bytes =
+                files.iter().map(|f| crate::common::read(f, crate::common::WEIGHTS)).collect::<Result<Vec<_>, _>>()?;
+            let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+            FeatureWeights::dog_affnet_hardnet(
+                [(&bytes[0], &names[0]), (&bytes[1], &names[1]), (&bytes[2], &names[2])],
+                &name,
+            )?
+        }
+        // The library refuses weights for SIFT with the reason (Extractor::new).
+        _ => {
+            return Err(Error::Config(format!(
+                "--feature-weights {name} given, but --features {} takes no weights (only dog-affnet-hardnet and \
+                 superpoint do)",
+                flavour.name()
+            )))
+        }
+    };
+    Ok(Some(Arc::new(weights)))
 }
 
 /// Runs `a` and `b`, in parallel under the `parallel` feature.

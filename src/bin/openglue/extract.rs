@@ -43,13 +43,21 @@ pub struct ExtractArgs {
     /// Refuse images (and resize targets) with more than P pixels.
     #[arg(long, default_value_t = DEFAULT_MAX_PIXELS)]
     max_pixels: u64,
+    /// Weights of a learned flavour: for superpoint a superpoint_v1.pth or pytorch-superpoint
+    /// .pth.tar file; for dog-affnet-hardnet a folder holding AffNet.pth, OriNet.pth and
+    /// checkpoint_liberty_with_aug.pth (such as torch hub's checkpoints folder).
+    #[arg(long)]
+    feature_weights: Option<PathBuf>,
     /// Output features file (safetensors).
     #[arg(long, short)]
     output: PathBuf,
 }
 
 pub fn run(a: ExtractArgs) -> Result<(), Error> {
-    let mut outputs = Outputs::new(&[&a.image], &[("--output", &a.output)])?;
+    let mut inputs = vec![a.image.as_path()];
+    let feature_weights = crate::args::feature_weight_files(a.features, a.feature_weights.as_deref());
+    inputs.extend(feature_weights.iter().map(|f| f.as_path()));
+    let mut outputs = Outputs::new(&inputs, &[("--output", &a.output)])?;
     let source = a.image.display().to_string();
     let extractor = Extractor::new(ExtractSettings {
         flavour: a.features,
@@ -57,18 +65,17 @@ pub fn run(a: ExtractArgs) -> Result<(), Error> {
         nms_diameter: a.nms_diameter,
         resize: a.resize,
         max_pixels: a.max_pixels,
+        feature_weights: crate::args::load_feature_weights(a.features, a.feature_weights.as_deref())?,
     })?;
     let bytes = read(&a.image, image_input(a.max_pixels))?;
     let features = extractor.extract_encoded(&bytes, &source)?.features;
     let [w, h] = features.image_size;
-    let meta = serde_json::json!({
-        "features": a.features.name(),
-        "image": source,
-        "max_keypoints": a.max_keypoints,
-        "nms_diameter": a.nms_diameter,
-        "rootsift": true,
-        "image_size": [w, h],
-    });
+    let mut meta = extractor.settings().to_json();
+    meta["image"] = source.into();
+    meta["image_size"] = serde_json::json!([w, h]);
+    if let Some(fw) = &extractor.settings().feature_weights {
+        meta["feature_weights"] = fw.name().into();
+    }
     let mut m = HashMap::new();
     m.insert("openglue_extract".to_string(), meta.to_string());
     let out = features.to_safetensors(Some(m))?;

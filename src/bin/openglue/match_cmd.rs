@@ -1,7 +1,7 @@
 //! `openglue match`: two images in, matches and verified two-view geometry out.
 //!
 //! ```text
-//! openglue match IMAGE0 IMAGE1 [--weights W] [--features sift-opencv|sift-kornia] [--max-keypoints 2048]
+//! openglue match IMAGE0 IMAGE1 [--weights W] [--features FLAVOUR [--feature-weights P]] [--max-keypoints 2048]
 //!     [--resize WxH|original] [--k0 fx,fy,cx,cy --k1 fx,fy,cx,cy]
 //!     [--geometry essential|fundamental|homography|none] [--threshold PX] [--seed S]
 //!     [--match-threshold 0.2] --output M.json [--viz M.png]
@@ -82,10 +82,12 @@ pub fn run(a: MatchArgs) -> Result<(), Error> {
     if let Some(w) = &p.weights {
         inputs.push(w.as_path());
     }
+    let feature_weights = crate::args::feature_weight_files(p.features, p.feature_weights.as_deref());
+    inputs.extend(feature_weights.iter().map(|f| f.as_path()));
     let mut outputs = Outputs::new(&inputs, &outputs)?;
     let geom = geometry_settings(a.geometry, a.k0.as_deref(), a.k1.as_deref(), p.threshold, p.seed)?;
     let extractor = p.extractor()?;
-    let matcher = p.matcher()?;
+    let matcher = p.matcher(extractor.settings())?;
 
     let (s0, s1) = (a.image0.display().to_string(), a.image1.display().to_string());
     let limit = image_input(p.max_pixels);

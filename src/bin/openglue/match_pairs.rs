@@ -241,7 +241,7 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
         };
         geoms.push(g);
     }
-    let matcher = pl.matcher()?;
+    let matcher = pl.matcher(&settings)?;
     let cache_dir = a.cache.clone().unwrap_or_else(|| a.output.join("features"));
     for d in [&a.output, &cache_dir] {
         std::fs::create_dir_all(d).map_err(|e| Error::Io {
@@ -254,6 +254,8 @@ pub fn run(a: MatchPairsArgs) -> Result<(), Error> {
     if let Some(w) = &pl.weights {
         inputs.push(w.as_path());
     }
+    let feature_weights = crate::args::feature_weight_files(pl.features, pl.feature_weights.as_deref());
+    inputs.extend(feature_weights.iter().map(|f| f.as_path()));
     let mut summary_output = Outputs::new(&inputs, &[("--output", &summary_path)])?;
 
     // Which pairs are new: outputs that exist, parse and record the same settings are kept.
