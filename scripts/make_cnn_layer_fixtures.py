@@ -79,7 +79,7 @@ def main() -> None:
     conv_case("conv1x1_bias", gen, 1, 16, 7, 6, 5, 1, 1, 0, 1, True)
     conv_case("conv8x8_nobias", gen, 4, 8, 5, 8, 8, 8, 1, 0, 1, False)
     conv_case("conv3x2_dilated_strided", gen, 1, 3, 4, 12, 13, (3, 2), (2, 1), (2, 1), (2, 3), True)
-    # Wider than one band of output pixels (src/nn/cnn/conv.rs BAND_COLUMNS = 1024), several bands.
+    # Wider than one band of output pixels (src/cnn/conv.rs BAND_COLUMNS = 1024), several bands.
     conv_case("conv3x3_bands", gen, 1, 2, 3, 40, 70, 3, 1, 1, 1, True)
 
     batchnorm_case("batchnorm_affine", gen, True)

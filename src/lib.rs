@@ -29,10 +29,14 @@
 //!   [`GrayImage`], the seeded RNG;
 //! - [`io`]: safetensors, the PyTorch checkpoint reader (zip + a pickle reader that executes
 //!   nothing), image decoding;
-//! - [`features`] (keypoints, local affine frames, NMS, the SIFT flavours, the features file),
+//! - [`cnn`]: the convolutional inference layers of the learned extractors (convolution, batch
+//!   norm, pooling, normalisations, bilinear sampling on `(N, C, H, W)` maps);
+//! - [`features`] (keypoints, local affine frames, NMS, the SIFT flavours, DoG-AffNet-HardNet and
+//!   SuperPoint, which use `cnn`, the features file),
 //!   [`geometry`] (minimal solvers, MAGSAC++, pose, metrics), and [`nn`] (the matcher: layers,
 //!   attention, GNN, optimal transport, weights), which uses `features`;
-//! - [`pipeline`]: [`Extractor`], [`Matcher`], pairs files and the batch metrics;
+//! - [`pipeline`]: [`Extractor`], the learned flavours' weights, [`Matcher`], pairs files and the
+//!   batch metrics;
 //! - the `openglue` binary: argument parsing, files, the feature cache and the picture.
 //!
 //! Every numeric routine of the matcher is generic over [`Real`] (`f32`, as PyTorch computes, and
@@ -56,6 +60,7 @@
 
 #![warn(missing_docs)]
 
+pub mod cnn;
 pub mod core;
 pub mod features;
 pub mod geometry;

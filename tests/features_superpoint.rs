@@ -24,6 +24,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use openglue::cnn::Maps;
 use openglue::core::error::Error;
 use openglue::core::tensor::{StateDict, Tensor};
 use openglue::features::superpoint::{
@@ -34,7 +35,6 @@ use openglue::features::Features;
 use openglue::io::image::decode_gray_opencv;
 use openglue::io::safetensors::read_safetensors;
 use openglue::io::torch::read_torch_checkpoint;
-use openglue::nn::cnn::Maps;
 use openglue::GrayImage;
 use proptest::prelude::*;
 

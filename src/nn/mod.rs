@@ -2,7 +2,6 @@
 //! weight loading. See [`matcher`] for the forward pass.
 
 pub mod attention;
-pub mod cnn;
 pub mod config;
 pub mod gnn;
 pub(crate) mod kernels;

@@ -6,10 +6,10 @@ use std::ops::Range;
 use std::sync::Mutex;
 
 use super::stack::{Block, BlockSpec, GroupMaps, Scratch};
+use crate::cnn::{standardize_each, Maps};
 use crate::core::error::{Error, Result};
 use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::tensor::StateDict;
-use crate::nn::cnn::{standardize_each, Maps};
 
 /// Side of the patches all three networks take (kornia's `PS = 32` for AffNet, `LAFOrienter(32)`
 /// and HardNet).

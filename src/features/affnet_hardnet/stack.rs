@@ -23,10 +23,10 @@
 //! same whichever thread computes it.
 
 use super::gemm::{multiply, pack_weights, Epilogue, Kernel};
+use crate::cnn::conv::ConvShape;
+use crate::cnn::{BatchNorm2d, Conv2d};
 use crate::core::error::{Error, Result};
 use crate::core::tensor::StateDict;
-use crate::nn::cnn::conv::ConvShape;
-use crate::nn::cnn::{BatchNorm2d, Conv2d};
 
 /// Upper bound on the im2col values built per product (256 Ki f32 = 1 MiB).
 pub(crate) const BLOCK_VALUES: usize = 1 << 18;
@@ -286,8 +286,8 @@ fn fill_row<const N: usize>(dst: &mut [f32], src: &[f32], stride: usize, x_off: 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cnn::Maps;
     use crate::core::tensor::Tensor;
-    use crate::nn::cnn::Maps;
 
     /// A group through one block equals the crate's per-image `Conv2d` + `BatchNorm2d` + ReLU.
     #[test]

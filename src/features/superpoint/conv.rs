@@ -20,7 +20,7 @@
 //! For output channel `o`: `acc = Σ_k w[o, k]·x_k` over `k = (c, u, v)` in PyTorch's weight order
 //! (`c` outer, then `u`, then `v`), starting from 0, one multiply-add per term; then
 //! `v = acc + b[o]`; with batch normalisation `v = v·α[o] + β'[o]` (a multiply, then an add:
-//! `nn::cnn::BatchNorm2d`'s folded terms); with ReLU `v = max(v, 0)` (NaN stays NaN). A pooled
+//! `cnn::BatchNorm2d`'s folded terms); with ReLU `v = max(v, 0)` (NaN stays NaN). A pooled
 //! convolution ([`PackedConv::forward_pooled`]) then keeps the maximum of each 2×2 block of
 //! those values (NaN if any is NaN; `⌊H/2⌋ × ⌊W/2⌋` outputs), as `nn.MaxPool2d(2, 2)` after the
 //! layer does, without storing the full-resolution map. [`first_stage`] also computes the
@@ -36,11 +36,11 @@
 //! by the shapes (runs of [`UNIT`] flat positions, or one pooled output row) and no sum crosses a
 //! unit, so results do not depend on the thread count.
 
+use crate::cnn::{BatchNorm2d, Conv2d, Maps};
 use crate::core::error::{Error, Result};
 use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::real::{with_scratch, Real};
 use crate::core::simd::{self, Level};
-use crate::nn::cnn::{BatchNorm2d, Conv2d, Maps};
 
 /// Output channels per packed weight block (the AVX-512 register tile's height).
 pub(crate) const BLOCK: usize = 8;
@@ -807,9 +807,9 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cnn::conv::ConvShape;
+    use crate::cnn::max_pool2d;
     use crate::core::tensor::{StateDict, Tensor};
-    use crate::nn::cnn::conv::ConvShape;
-    use crate::nn::cnn::max_pool2d;
 
     fn lcg(seed: u64, n: usize) -> Vec<f64> {
         let mut s = seed;
@@ -848,7 +848,7 @@ mod tests {
         p
     }
 
-    /// The reference: `nn::cnn`'s im2col convolution, batch norm, ReLU (and max pooling).
+    /// The reference: `cnn`'s im2col convolution, batch norm, ReLU (and max pooling).
     fn reference(conv: &Conv2d<f32>, bn: Option<&BatchNorm2d<f32>>, relu: bool, x: &Maps<f32>) -> Maps<f32> {
         let mut y = conv.forward(x).unwrap();
         if let Some(bn) = bn {
@@ -935,7 +935,7 @@ mod tests {
         out
     }
 
-    /// The packed kernels equal `nn::cnn`'s layers (up to rounding) at every level, keep the
+    /// The packed kernels equal `cnn`'s layers (up to rounding) at every level, keep the
     /// border at zero, and the SIMD kernels agree bit for bit; pooling included.
     #[test]
     fn packed_convolution_matches_the_layers() {

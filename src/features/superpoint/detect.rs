@@ -22,11 +22,11 @@
 //!
 //! The local affine frame of a keypoint is `[[1, 0, x], [0, 1, y]]` (OpenGlue sets the scale to 1).
 
+use crate::cnn::{sample_bilinear, Maps};
 use crate::core::error::{Error, Result};
 use crate::core::image::GrayImage;
 use crate::core::real::Real;
 use crate::features::file::Features;
-use crate::nn::cnn::{sample_bilinear, Maps};
 
 use super::model::{SuperPoint, CELL};
 

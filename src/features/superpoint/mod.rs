@@ -23,9 +23,9 @@
 //!   them, responses = scores and unit-norm descriptors;
 //! - `conv` (crate-internal): the convolution kernels (direct 3×3 and 1×1 convolutions on
 //!   zero-bordered planes, with the bias, batch norm, ReLU and 2×2 max pooling applied to each
-//!   register tile before it is stored). The layers of `crate::nn::cnn` load and check the weights
+//!   register tile before it is stored). The layers of `crate::cnn` load and check the weights
 //!   (and fold each batch norm as PyTorch does) and sample the descriptors; the unit tests of
-//!   `conv` compare its kernels with `nn::cnn`'s convolution, batch norm, ReLU and pooling.
+//!   `conv` compare its kernels with `cnn`'s convolution, batch norm, ReLU and pooling.
 //!
 //! # Agreement with PyTorch and determinism
 //! The golden test (tests/features_superpoint.rs, fixtures from

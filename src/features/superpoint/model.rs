@@ -42,14 +42,14 @@
 
 use std::collections::BTreeSet;
 
+use crate::cnn::conv::ConvShape;
+use crate::cnn::{BatchNorm2d, Conv2d, Maps};
 use crate::core::error::{quoted_name, Error, Result};
 use crate::core::image::GrayImage;
 use crate::core::parallel::{for_each_unit, SharedMut};
 use crate::core::real::Real;
 use crate::core::tensor::StateDict;
 use crate::io::torch::read_torch_checkpoint;
-use crate::nn::cnn::conv::ConvShape;
-use crate::nn::cnn::{BatchNorm2d, Conv2d, Maps};
 
 use super::conv::{first_stage, PackedConv, Padded};
 

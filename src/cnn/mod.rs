@@ -14,7 +14,7 @@
 //! for every thread count and for the serial build. Each layer is generic over
 //! [`Real`](crate::core::real::Real) (`f32` and `f64`).
 //!
-//! Each layer is compared with PyTorch in `tests/nn_cnn.rs` (goldens written by
+//! Each layer is compared with PyTorch in `tests/cnn_layers.rs` (goldens written by
 //! `scripts/make_cnn_layer_fixtures.py`) and checked with proptest invariants.
 
 pub mod conv;

@@ -1,4 +1,4 @@
-//! The CNN inference layers (src/nn/cnn) against PyTorch's own CPU layers: golden fixtures written
+//! The CNN inference layers (src/cnn) against PyTorch's own CPU layers: golden fixtures written
 //! by scripts/make_cnn_layer_fixtures.py, one `#[test]` per case and dtype, plus proptest
 //! invariants that need no reference.
 //!
@@ -8,10 +8,10 @@
 
 use std::path::Path;
 
+use openglue::cnn::conv::ConvShape;
+use openglue::cnn::{max_pool2d, sample_bilinear, standardize_each, BatchNorm2d, Conv2d, Maps};
 use openglue::core::{StateDict, Tensor};
 use openglue::io::safetensors::read_safetensors;
-use openglue::nn::cnn::conv::ConvShape;
-use openglue::nn::cnn::{max_pool2d, sample_bilinear, standardize_each, BatchNorm2d, Conv2d, Maps};
 use openglue::Real;
 use proptest::prelude::*;
 use serde_json::Value;
