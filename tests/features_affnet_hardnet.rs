@@ -186,6 +186,50 @@ fn each_stage_matches_kornia_on_its_input() {
     }
 }
 
+/// The chain from the reference's detections: kornia_moons' LAFs of cv2's keypoints (the
+/// fixture's `det_lafs`) through our AffNet → OriNet → patches → HardNet, each stage on our own
+/// previous stage's output, against the reference's final LAFs and descriptors.
+///
+/// Measured: AffNet LAFs 100% within 1e-3 on both photos; final LAFs within 1e-3 and cosine
+/// ≥ 0.999 for 99.80% on both (coffee 2044 of 2048, camera_256 508 of 509). The few misses are
+/// OriNet turns of 1e-3 to 5e-3 rad (worst cosine 0.945 on coffee) that come from AffNet's f32
+/// rounding: their AffNet LAF entries differ from the reference's by ≤ 7e-4 px (≤ 3.1e-5 relative
+/// to the scale), and on the reference's own AffNet LAF our OriNet agrees to ≤ 1.2e-4. They are not
+/// a pyramid level flip (scales 18 to 28, level 0; the boundary is at 32) nor an angle wrap at ±π.
+#[test]
+fn chain_from_reference_detections_matches_kornia() {
+    let m = model();
+    for name in PHOTOS {
+        let r = reference(name);
+        let n = r.det_lafs.len();
+        let img = PatchImage::new(&image(name)).unwrap();
+        let aff = m.adapt_shapes(&img, &r.det_lafs).unwrap();
+        let lafs = m.orient(&img, &aff).unwrap();
+        let desc = m.describe(&img, &lafs).unwrap();
+        let cos = |i: usize| {
+            cosine(
+                &desc[i * HARDNET_DIM..(i + 1) * HARDNET_DIM],
+                &r.descriptors[i * HARDNET_DIM..(i + 1) * HARDNET_DIM],
+            )
+        };
+        let f_aff = fraction(n, |i| laf_diff(&aff[i], &r.aff_lafs[i]) <= LAF_TOL);
+        let f_laf = fraction(n, |i| laf_diff(&lafs[i], &r.lafs[i]) <= LAF_TOL);
+        let f_desc = fraction(n, |i| cos(i) >= 0.999);
+        let f_both = fraction(n, |i| laf_diff(&lafs[i], &r.lafs[i]) <= LAF_TOL && cos(i) >= 0.999);
+        let worst_laf = (0..n).map(|i| laf_diff(&lafs[i], &r.lafs[i])).fold(0.0, f32::max);
+        let worst_cos = (0..n).map(cos).fold(1.0, f32::min);
+        println!(
+            "{name}: {n} keypoints from the reference's detections; within {LAF_TOL}: AffNet {:.2}%, final LAF \
+             {:.2}% (max {worst_laf:.2e}); cosine ≥ 0.999 {:.2}% (min {worst_cos:.5}); both {:.2}%",
+            100.0 * f_aff,
+            100.0 * f_laf,
+            100.0 * f_desc,
+            100.0 * f_both
+        );
+        assert!(f_aff >= 0.99 && f_laf >= 0.99 && f_desc >= 0.99 && f_both >= 0.99, "{name}");
+    }
+}
+
 #[test]
 fn detections_match_opencv_and_kornia_moons() {
     for name in PHOTOS {
