@@ -252,11 +252,25 @@ fn centre_close(a: &Laf<f32>, b: &Laf<f32>) -> bool {
     (a[0][2] - b[0][2]).hypot(a[1][2] - b[1][2]) <= 0.1
 }
 
-/// End to end, our detections differ from cv2's by ~1e-4 px and ~1e-5° (median; see
-/// tests/features_sift_opencv.rs), and the random networks amplify such differences far more than
-/// trained ones would: a 0.005 px shift of a patch turns OriNet's angle by 3e-3 rad (median) and a
-/// 0.01 rad turn of a HardNet patch gives a cosine of 0.98 (median) on these fixtures. So the end-to-end
-/// bounds are looser than the stage bounds above, which hold on the reference's own inputs.
+/// End to end from our own SIFT detections. The bounds are looser than the stage and chain
+/// bounds above, and measured, not the issue's 99 %. Measured on these fixtures (random weights):
+/// centres within 0.1 px 99.85 % (coffee) and 99.80 % (camera_256); descriptor cosine ≥ 0.999
+/// only 81.84 % and 79.57 % (median 0.99997 and 0.99999).
+///
+/// The cause is the detections, not the networks, which agree to ≥ 99.8 % when they start from
+/// the reference's detections (`chain_from_reference_detections_matches_kornia`). Our SIFT
+/// keypoint centres differ from cv2's by 4.6e-5 px (coffee) and 3.4e-5 px (camera_256) at the
+/// median, and by up to 0.04 and 0.06 px on the weakest keypoints (`contrastThreshold = -10000`
+/// keeps extrema in nearly flat regions, whose sub-pixel fit is ill-conditioned). The random
+/// OriNet amplifies such shifts: a 0.005 px patch shift turns its angle by about 3e-3 rad
+/// (median), and a 0.01 rad turn of a HardNet patch gives a cosine of 0.98 (median).
+///
+/// Trained weights are smoother. With the published AffNet.pth and OriNet.pth (kornia's files,
+/// not committed) and the random HardNet, against a reference made the same way, cosine ≥ 0.999
+/// reaches 99.51 % (coffee) and 96.66 % (camera_256). camera_256 has 17 misses: 14 among its 69
+/// weakest keypoints, whose centres are off by 2e-3 to 6e-2 px; 2 off by 1e-4 to 3e-4 px that OriNet
+/// turns by about 5e-3 rad; and 1 reference keypoint with no counterpart within 0.1 px. With those
+/// weights the chain from the reference's detections gives 100 % on both photos.
 #[test]
 fn end_to_end_reproduces_openglue() {
     let m = model();
@@ -282,10 +296,11 @@ fn end_to_end_reproduces_openglue() {
 
         let n = r.lafs.len();
         let (mut centre, mut aff_ok, mut laf_ok, mut cos_ok, mut cos_strict) = (0, 0, 0, 0, 0);
-        let mut cosines = Vec::new();
+        let (mut cosines, mut offsets) = (Vec::new(), Vec::new());
         for i in 0..n {
             let Some(j) = (0..f.len()).find(|&j| centre_close(&f.lafs[j], &r.lafs[i])) else { continue };
             centre += 1;
+            offsets.push((f.lafs[j][0][2] - r.lafs[i][0][2]).hypot(f.lafs[j][1][2] - r.lafs[i][1][2]));
             aff_ok += (laf_diff(&aff[j], &r.aff_lafs[i]) <= 1e-2) as usize;
             laf_ok += (laf_diff(&f.lafs[j], &r.lafs[i]) <= 0.05) as usize;
             let c = cosine(f.descriptor(j), &r.descriptors[i * HARDNET_DIM..(i + 1) * HARDNET_DIM]);
@@ -295,10 +310,13 @@ fn end_to_end_reproduces_openglue() {
         }
         cosines.sort_by(|a, b| a.total_cmp(b));
         let median = cosines[cosines.len() / 2];
+        offsets.sort_by(|a, b| a.total_cmp(b));
+        let (off_median, off_max) = (offsets[offsets.len() / 2], offsets[offsets.len() - 1]);
         let pct = |c: usize| 100.0 * c as f64 / n as f64;
         println!(
             "{name}: reference {n}, ours {}; centre within 0.1 px {:.2}%, AffNet LAF within 1e-2 {:.2}%, \
-             final LAF within 0.05 {:.2}%, cosine ≥ 0.95 {:.2}% (≥ 0.999 {:.2}%, median {median:.5})",
+             final LAF within 0.05 {:.2}%, cosine ≥ 0.95 {:.2}% (≥ 0.999 {:.2}%, median {median:.5}); centre \
+             offset median {off_median:.1e} px, max {off_max:.1e} px",
             f.len(),
             pct(centre),
             pct(aff_ok),
