@@ -62,9 +62,10 @@
 //! channel-major matrix products (im2col panels and packed AVX-512 or AVX2 + FMA kernels, which
 //! give the same bits; the crate's generic gemm without AVX2 and FMA); the units are fixed by `N`
 //! alone, so the result is bit-identical for every thread count. HardNet dominates: about 39 M
-//! multiply-adds per patch, 80 G for 2048 keypoints (AffNet and OriNet about 10 M each). On a
-//! 960×720 photo with 2048 keypoints and 2 threads this takes 0.87 s where OpenGlue's PyTorch
-//! module takes 2.5 s on the same machine (scripts/bench_affnet_hardnet.py).
+//! multiply-adds per patch, 80 G for 2048 keypoints (AffNet and OriNet about 10 M each). Speed is
+//! measured with scripts/bench_extractors.py, which times the whole `openglue extract` against
+//! the reference: with 2 threads on an AMD EPYC, `dog-affnet-hardnet` takes 0.864 s where
+//! OpenGlue's PyTorch module takes 2.302 s (0.38×).
 
 pub mod affnet;
 mod frames;
