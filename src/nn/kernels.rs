@@ -56,6 +56,7 @@ use crate::core::simd::{self, Level};
 pub(crate) const POINT_CHUNK: usize = 256;
 
 /// Keys per block of the value product: `JB × QW` scores plus `JB × dh` values stay in L1.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) const JB: usize = 128;
 
 /// Softmax attention of all heads with a fused kernel, if [`crate::core::simd::level`] allows one for this
