@@ -51,6 +51,24 @@ enum Model {
 
 /// Loaded weights of a learned flavour, with their name and hash.
 ///
+/// ```
+/// use std::sync::Arc;
+/// use openglue::pipeline::{ExtractSettings, Extractor, FeatureWeights, Flavour};
+/// // The golden fixtures' random weights, in the format of MagicLeap's superpoint_v1.pth.
+/// let bytes = std::fs::read("fixtures/superpoint/superpoint_v1.pth")?;
+/// let weights = FeatureWeights::superpoint(&bytes, "superpoint_v1.pth")?;
+/// assert_eq!((weights.flavour(), weights.descriptor_dim()), (Flavour::SuperPoint, 256));
+/// let extractor = Extractor::new(ExtractSettings {
+///     flavour: Flavour::SuperPoint,
+///     max_keypoints: 500,
+///     feature_weights: Some(Arc::new(weights)),
+///     ..Default::default()
+/// })?;
+/// let features = extractor.extract_encoded(&std::fs::read("fixtures/match/coffee_a.jpg")?, "coffee_a.jpg")?;
+/// assert!(features.features.len() <= 500 && features.features.descriptor_dim == 256);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+///
 /// Two `FeatureWeights` are equal when they are for the same flavour and their files hash equally,
 /// whatever their names: equal weights give equal features.
 #[derive(Clone)]
