@@ -299,3 +299,41 @@ fn match_pairs_cache_is_keyed_by_the_weights() {
     assert_eq!(other["images_extracted"], 2, "{other}");
     assert_eq!(other["images_from_cache"], 0, "{other}");
 }
+
+/// `match-features` reads the flavour a features file was extracted with and refuses a model whose
+/// side information SuperPoint keypoints cannot give; a model for them matches.
+#[test]
+fn match_features_refuses_frames_superpoint_lacks() {
+    let d = tmpdir("match-features");
+    let f = d.join("sp.safetensors");
+    ok(&bin()
+        .arg("extract")
+        .arg(fixture("match/coffee_a.jpg"))
+        .args(["--features", "superpoint", "--max-keypoints", "200", "--feature-weights"])
+        .arg(fixture(SUPERPOINT_V1))
+        .arg("-o")
+        .arg(&f)
+        .output()
+        .unwrap());
+    let run = |model: &Path| {
+        bin()
+            .arg("match-features")
+            .arg("--weights")
+            .arg(model)
+            .arg("--features0")
+            .arg(&f)
+            .arg("--features1")
+            .arg(&f)
+            .arg("-o")
+            .arg(d.join("m.json"))
+            .output()
+            .unwrap()
+    };
+    let o = run(&random_model(&d, 256, SideInfoMethod::Rotation));
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("superpoint features") && e.contains("no affine frame") && e.contains("'rotation'"), "{e}");
+    ok(&run(&random_model(&d, 256, SideInfoMethod::None)));
+    let m = json(&d.join("m.json"));
+    assert_eq!(m["matches0"].as_array().unwrap().len(), 200, "one entry per keypoint of image 0");
+}

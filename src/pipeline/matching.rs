@@ -7,8 +7,8 @@ use crate::features::SideInfoMethod;
 use crate::geometry::linalg::Mat3;
 use crate::geometry::magsac::{self, MagsacConfig, ModelKind};
 use crate::geometry::solvers::Point;
-use crate::nn::{ConfigHints, OpenGlue};
-use crate::pipeline::extractor::{ExtractSettings, ImageFeatures, LocalFrames};
+use crate::nn::{ConfigHints, MatcherConfig, OpenGlue};
+use crate::pipeline::extractor::{ExtractSettings, Flavour, ImageFeatures, LocalFrames};
 
 /// The default model's weights (D = 128, 6 stages, 4 heads, softmax attention, `scale_rotation`
 /// side information, residual; its configuration is stored in the file's metadata). See
@@ -249,43 +249,9 @@ impl Matcher {
 
     /// Checks that the model was built for the features `extract` computes (descriptor width, side
     /// information against the flavour's [`LocalFrames`]), so that a model that does not fit fails
-    /// before any image work.
+    /// before any image work. See [`check_model_fits`].
     pub fn check_fits(&self, extract: &ExtractSettings) -> Result<()> {
-        let c = &self.model.config;
-        let flavour = extract.flavour;
-        let mut problems = Vec::new();
-        let d = extract.descriptor_dim();
-        if c.descriptor_dim != d {
-            problems.push(format!(
-                "it expects descriptors of width D = {}, but {} descriptors have width {d}",
-                c.descriptor_dim,
-                flavour.name()
-            ));
-        }
-        match (flavour.frames(), c.side_info) {
-            (_, SideInfoMethod::None) | (LocalFrames::Affine, _) => {}
-            (LocalFrames::Similarity, SideInfoMethod::Affine) => problems.push(format!(
-                "its side information is 'affine' (full affine shapes), but {} keypoints have similarity frames \
-                 (scale and orientation only); expected none, scale, rotation or scale_rotation",
-                flavour.name()
-            )),
-            (LocalFrames::Similarity, _) => {}
-            (LocalFrames::None, side) => problems.push(format!(
-                "its side information is '{}', but {} keypoints carry no affine frame (each gets the identity \
-                 frame, scale 1 and orientation 0, so that input would be constant); expected a model trained \
-                 with side information 'none'",
-                side.name(),
-                flavour.name()
-            )),
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(Error::mismatch(
-                format!("model {}", self.name),
-                format!("does not fit --features {}: {}", flavour.name(), problems.join("; ")),
-            ))
-        }
+        check_model_fits(&self.model.config, &self.name, extract.flavour, extract.descriptor_dim())
     }
 
     /// Matches two images' features and verifies the matches with MAGSAC++ (PROSAC-ordered by
@@ -360,6 +326,47 @@ impl Matcher {
             "K0": geom.intrinsics.map(|k| k.0),
             "K1": geom.intrinsics.map(|k| k.1),
         })
+    }
+}
+
+/// Checks that a matcher configured as `config` (`model` names it) fits features of `flavour` with
+/// descriptors of width `descriptor_dim`: the widths must agree, SIFT's similarity frames cannot
+/// give `affine` side information, and SuperPoint's keypoints, which carry no frame, fit only
+/// side information `none`. The error lists every problem.
+pub fn check_model_fits(config: &MatcherConfig, model: &str, flavour: Flavour, descriptor_dim: usize) -> Result<()> {
+    let c = config;
+    let mut problems = Vec::new();
+    let d = descriptor_dim;
+    if c.descriptor_dim != d {
+        problems.push(format!(
+            "it expects descriptors of width D = {}, but {} descriptors have width {d}",
+            c.descriptor_dim,
+            flavour.name()
+        ));
+    }
+    match (flavour.frames(), c.side_info) {
+        (_, SideInfoMethod::None) | (LocalFrames::Affine, _) => {}
+        (LocalFrames::Similarity, SideInfoMethod::Affine) => problems.push(format!(
+            "its side information is 'affine' (full affine shapes), but {} keypoints have similarity frames \
+             (scale and orientation only); expected none, scale, rotation or scale_rotation",
+            flavour.name()
+        )),
+        (LocalFrames::Similarity, _) => {}
+        (LocalFrames::None, side) => problems.push(format!(
+            "its side information is '{}', but {} keypoints carry no affine frame (each gets the identity \
+             frame, scale 1 and orientation 0, so that input would be constant); expected a model trained \
+             with side information 'none'",
+            side.name(),
+            flavour.name()
+        )),
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::mismatch(
+            format!("model {model}"),
+            format!("does not fit {} features: {}", flavour.name(), problems.join("; ")),
+        ))
     }
 }
 

@@ -22,6 +22,7 @@ use openglue::features::Features;
 use openglue::io::safetensors::{write_safetensors, OwnedTensor};
 use openglue::nn::weights::{load_weights, save_safetensors};
 use openglue::nn::{AttentionKind, ConfigHints, MatcherConfig, OpenGlue};
+use openglue::pipeline::{check_model_fits, Flavour};
 use openglue::{Error, Real};
 use serde::Serialize;
 
@@ -163,9 +164,19 @@ fn main() -> ExitCode {
     }
 }
 
-fn load_features(path: &Path) -> Result<Features, Error> {
+/// A features file, with the flavour its `openglue_extract` metadata names (files written by
+/// `openglue extract`; `None` for other files).
+fn load_features(path: &Path) -> Result<(Features, Option<Flavour>), Error> {
     let src = path.display().to_string();
-    Features::from_safetensors(&read(path, FEATURES)?, &src)
+    let bytes = read(path, FEATURES)?;
+    let features = Features::from_safetensors(&bytes, &src)?;
+    // The header alone (already checked by from_safetensors): which flavour wrote the file.
+    let flavour = safetensors::SafeTensors::read_metadata(&bytes)
+        .ok()
+        .and_then(|(_, meta)| meta.metadata().as_ref()?.get("openglue_extract").cloned())
+        .and_then(|json| serde_json::from_str::<serde_json::Value>(&json).ok())
+        .and_then(|v| Flavour::from_name(v.get("features")?.as_str()?).ok());
+    Ok((features, flavour))
 }
 
 #[derive(Serialize)]
@@ -203,12 +214,18 @@ fn run_match<T: Real>(
     weights: &[u8],
     wsrc: &str,
     hints: &ConfigHints,
-    f0: &Features,
-    f1: &Features,
+    (f0, flavour0): &(Features, Option<Flavour>),
+    (f1, flavour1): &(Features, Option<Flavour>),
 ) -> Result<(), Error> {
     let model = OpenGlue::<T>::from_bytes(weights, wsrc, hints)?;
     let d = model.config.descriptor_dim;
-    for (path, f) in [(&a.features0, f0), (&a.features1, f1)] {
+    for (path, f, flavour) in [(&a.features0, f0, flavour0), (&a.features1, f1, flavour1)] {
+        // Files written by `openglue extract` name their flavour: refuse a model whose side
+        // information those keypoints cannot give (SuperPoint's carry no frame).
+        if let Some(flavour) = flavour {
+            check_model_fits(&model.config, wsrc, *flavour, f.descriptor_dim)
+                .map_err(|e| Error::mismatch(path.display().to_string(), e.to_string()))?;
+        }
         if f.descriptor_dim != d && !f.is_empty() {
             return Err(Error::mismatch(
                 path.display().to_string(),
