@@ -8,7 +8,8 @@
 //!   the features, and [`Matcher::match_and_verify`] returns a [`PairResult`], the record
 //!   `openglue match` writes as JSON;
 //! - [`correspondences`] parses `openglue estimate`'s correspondence CSV and batch JSON lines,
-//!   [`pairs`] parses pairs files and [`evaluation`] computes the metrics `match-pairs` reports.
+//!   [`pairs`] parses pairs files, [`pair_generation`] writes them (exhaustive or sequential) and
+//!   [`evaluation`] computes the metrics `match-pairs` reports.
 //!
 //! The binary adds only argument parsing, file I/O, atomic writes, the feature cache, resume,
 //! the progress bar and the picture.
@@ -18,6 +19,7 @@ pub mod evaluation;
 mod extractor;
 mod feature_weights;
 mod matching;
+pub mod pair_generation;
 pub mod pairs;
 
 pub use correspondences::{batch_lines, parse_batch_line, parse_correspondences_csv, BatchProblem};
