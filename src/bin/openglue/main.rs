@@ -13,6 +13,7 @@ mod estimate;
 mod extract;
 mod match_cmd;
 mod match_pairs;
+mod pairs;
 mod progress;
 mod viz;
 
@@ -39,6 +40,8 @@ enum Command {
     Match(match_cmd::MatchArgs),
     /// Match a list of image pairs with cached features, in parallel; resumable; optional metrics.
     MatchPairs(match_pairs::MatchPairsArgs),
+    /// Write a pairs file for match-pairs: every pair of images, or each with the next ones.
+    Pairs(pairs::PairsArgs),
     /// Match two features files with an OpenGlue model and write the matches as JSON.
     MatchFeatures(MatchFeaturesArgs),
     /// Convert a Lightning .ckpt / .pth / safetensors model to safetensors with its full config.
@@ -150,6 +153,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Match(a) => match_cmd::run(a),
         Command::MatchPairs(a) => match_pairs::run(a),
+        Command::Pairs(a) => pairs::run(a),
         Command::MatchFeatures(a) => match_features(a),
         Command::Convert(a) => convert(a),
         Command::Extract(a) => extract::run(a),
