@@ -138,15 +138,17 @@ fn sequential_pairs_each_image_with_the_next_window_images_and_loop_wraps_around
 fn a_directory_is_searched_recursively_and_written_relative_and_sorted() {
     let d = tmpdir("dir");
     let img = d.join("images");
-    for rel in ["b.PNG", "a/z.jpeg", "a/deep/er/y.Tif", "c.JPG", "d.pgm", "e.ppm", "f.pnm", "g.tiff"] {
+    let images = ["b.PNG", "a/z.jpeg", "a/deep/er/y.Tif", "c.JPG", "d.pgm", "e.ppm", "f.pnm", "g.tiff"];
+    for rel in images {
         touch(&img, rel);
     }
     for rel in ["notes.txt", "a/raw.cr2", "a/deep/png", "h.png.bak"] {
         touch(&img, rel);
     }
     let got = lines(&pairs(&["sequential", "--window", "1"], &img));
-    let mut expected = vec!["a/deep/er/y.Tif", "a/z.jpeg", "b.PNG", "c.JPG", "d.pgm", "e.ppm", "f.pnm", "g.tiff"];
+    let mut expected = images;
     expected.sort_unstable(); // byte order of the relative paths
+    assert_eq!(expected[..2], ["a/deep/er/y.Tif", "a/z.jpeg"]);
     let want: Vec<String> = expected.windows(2).map(|w| format!("{} {}", w[0], w[1])).collect();
     assert_eq!(got, want);
     // A list is not sorted: its order is kept, comments, blank lines and a BOM skipped.
