@@ -48,6 +48,15 @@ fn ok(o: &Output) {
     assert!(o.status.success(), "exit {:?}: {}", o.status, stderr(o));
 }
 
+/// `openglue match` of the coffee pair with `--features flavour --feature-weights weights`,
+/// writing `out`.
+fn match_with(flavour: &str, weights: &Path, out: &Path) -> Command {
+    let [a, b] = image_pair();
+    let mut cmd = bin();
+    cmd.arg("match").args([&a, &b]).args(["--features", flavour, "--feature-weights"]).arg(weights).arg("-o").arg(out);
+    cmd
+}
+
 const SUPERPOINT_V1: &str = "superpoint/superpoint_v1.pth";
 const SUPERPOINT_BN: &str = "superpoint/superpoint_bn.pth.tar";
 const AFFNET_DIR: &str = "affnet_hardnet/weights";
@@ -89,41 +98,17 @@ fn learned_flavours_need_their_weights() {
     );
     assert!(e.contains("takes no weights"), "{e}");
     // dog-affnet-hardnet takes a folder with all three files; superpoint a file.
-    let e = fails(
-        bin()
-            .arg("match")
-            .args([&a, &b])
-            .args(["--features", "dog-affnet-hardnet", "--feature-weights"])
-            .arg(fixture(SUPERPOINT_V1))
-            .arg("-o")
-            .arg(d.join("m.json")),
-    );
+    let e = fails(&mut match_with("dog-affnet-hardnet", &fixture(SUPERPOINT_V1), &d.join("m.json")));
     assert!(e.contains("is not a folder"), "{e}");
     let partial = d.join("partial");
     std::fs::create_dir_all(&partial).unwrap();
     std::fs::copy(fixture(AFFNET_DIR).join("AffNet.pth"), partial.join("AffNet.pth")).unwrap();
-    let e = fails(
-        bin()
-            .arg("match")
-            .args([&a, &b])
-            .args(["--features", "dog-affnet-hardnet", "--feature-weights"])
-            .arg(&partial)
-            .arg("-o")
-            .arg(d.join("m.json")),
-    );
+    let e = fails(&mut match_with("dog-affnet-hardnet", &partial, &d.join("m.json")));
     assert!(
         e.contains("OriNet.pth") && e.contains("checkpoint_liberty_with_aug.pth") && !e.contains("has no AffNet"),
         "{e}"
     );
-    let e = fails(
-        bin()
-            .arg("match")
-            .args([&a, &b])
-            .args(["--features", "superpoint", "--feature-weights"])
-            .arg(fixture(AFFNET_DIR))
-            .arg("-o")
-            .arg(d.join("m.json")),
-    );
+    let e = fails(&mut match_with("superpoint", &fixture(AFFNET_DIR), &d.join("m.json")));
     assert!(e.contains("is a folder"), "{e}");
     // Weights of the other learned flavour.
     let e = fails(
@@ -140,34 +125,15 @@ fn learned_flavours_need_their_weights() {
 
 #[test]
 fn a_model_that_does_not_fit_is_refused_before_image_work() {
-    let [a, b] = image_pair();
     let d = tmpdir("fit");
     // The default model: D = 128 with scale_rotation side information; SuperPoint gives D = 256
     // without frames: both problems are named.
-    let e = fails(
-        bin()
-            .arg("match")
-            .args([&a, &b])
-            .args(["--features", "superpoint", "--feature-weights"])
-            .arg(fixture(SUPERPOINT_V1))
-            .arg("-o")
-            .arg(d.join("m.json")),
-    );
+    let e = fails(&mut match_with("superpoint", &fixture(SUPERPOINT_V1), &d.join("m.json")));
     assert!(e.contains("D = 128") && e.contains("width 256"), "{e}");
     assert!(e.contains("no affine frame") && e.contains("'none'"), "{e}");
     // A D = 256 model that uses scales: only the frame problem.
     let model = random_model(&d, 256, SideInfoMethod::Scale);
-    let e = fails(
-        bin()
-            .arg("match")
-            .args([&a, &b])
-            .args(["--features", "superpoint", "--feature-weights"])
-            .arg(fixture(SUPERPOINT_V1))
-            .arg("--weights")
-            .arg(&model)
-            .arg("-o")
-            .arg(d.join("m.json")),
-    );
+    let e = fails(match_with("superpoint", &fixture(SUPERPOINT_V1), &d.join("m.json")).arg("--weights").arg(&model));
     assert!(e.contains("no affine frame") && !e.contains("width 256"), "{e}");
 }
 

@@ -7,12 +7,14 @@
 //! returned for each. Corrupt, truncated and hostile files are built here, with a small legacy
 //! file writer and a pickle assembler.
 
+mod common;
+use common::torch::{assert_matches_expected, expect_err, read};
+
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use openglue::io::torch::{is_legacy_torch, is_zip, read_torch_checkpoint};
-use openglue::Error;
 use proptest::prelude::*;
 use serde_json::Value;
 
@@ -35,29 +37,6 @@ fn legacy_fixtures() -> Vec<PathBuf> {
     v
 }
 
-fn read(path: &Path) -> Vec<u8> {
-    std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-fn message(e: &Error) -> String {
-    match e {
-        Error::Format { message, .. } => message.clone(),
-        other => panic!("expected Error::Format, got {other:?}"),
-    }
-}
-
-fn expect_err(bytes: &[u8], needle: &str) -> String {
-    match read_torch_checkpoint(bytes, "test.pth") {
-        Ok(sd) => panic!("expected an error containing {needle:?}, got {} tensors", sd.tensors.len()),
-        Err(e) => {
-            let m = message(&e);
-            assert!(m.contains(needle), "error {m:?} does not contain {needle:?}");
-            assert_eq!(e.to_string(), format!("test.pth: {m}"));
-            m
-        }
-    }
-}
-
 // ---------------------------------------------------------------------------------------------
 // Generated fixtures
 // ---------------------------------------------------------------------------------------------
@@ -69,24 +48,7 @@ fn check_against_json(path: &Path) -> usize {
     assert!(!is_zip(&bytes) && is_legacy_torch(&bytes), "{name}: not sniffed as legacy");
     let sd = read_torch_checkpoint(&bytes, &name).unwrap_or_else(|e| panic!("{name}: {e}"));
     assert_eq!(sd.source, name);
-    let exp: Value = serde_json::from_slice(&read(&fixture_dir().join(format!("{name}.json")))).unwrap();
-    let exp = exp["tensors"].as_object().unwrap();
-    let want: BTreeSet<&str> = exp.keys().map(String::as_str).collect();
-    let got: BTreeSet<&str> = sd.tensors.keys().map(String::as_str).collect();
-    assert_eq!(got, want, "{name}: key sets differ");
-    for (key, e) in exp {
-        let t = &sd.tensors[key];
-        let shape: Vec<usize> = e["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
-        assert_eq!(t.shape, shape, "{name}: {key} shape");
-        let bits = e["bits"].as_array().unwrap();
-        assert_eq!(t.data.len(), bits.len(), "{name}: {key} numel");
-        for (i, (v, b)) in t.data.iter().zip(bits).enumerate() {
-            let want = f64::from_bits(u64::from_str_radix(b.as_str().unwrap(), 16).unwrap());
-            let same = if want.is_nan() { v.is_nan() } else { v.to_bits() == want.to_bits() };
-            assert!(same, "{name}: {key}[{i}] = {v:e}, expected {want:e} ({})", e["dtype"]);
-        }
-    }
-    sd.tensors.len()
+    assert_matches_expected(&sd, &read(&fixture_dir().join(format!("{name}.json"))), &name)
 }
 
 #[test]

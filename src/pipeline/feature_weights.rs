@@ -17,14 +17,14 @@
 use std::sync::Arc;
 
 use crate::core::error::{Error, Result};
-use crate::features::affnet_hardnet::DogAffNetHardNet;
+use crate::features::affnet_hardnet::{DogAffNetHardNet, AFFNET_FILE, HARDNET_FILE, ORINET_FILE};
 use crate::features::superpoint::SuperPoint;
 use crate::pipeline::extractor::Flavour;
 use crate::pipeline::matching::fnv1a64;
 
 /// The file names of `dog-affnet-hardnet`'s weights, in the order AffNet, OriNet, HardNet: the
 /// names kornia downloads them under.
-pub const DOG_AFFNET_HARDNET_FILES: [&str; 3] = ["AffNet.pth", "OriNet.pth", "checkpoint_liberty_with_aug.pth"];
+pub const DOG_AFFNET_HARDNET_FILES: [&str; 3] = [AFFNET_FILE, ORINET_FILE, HARDNET_FILE];
 
 /// Where each flavour's weights are published (for error messages and the docs).
 pub fn weights_source(flavour: Flavour) -> &'static str {

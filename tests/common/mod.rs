@@ -61,3 +61,4 @@ pub fn feature_bits(f: &Features) -> Vec<u32> {
         .map(|v| v.to_bits())
         .collect()
 }
+pub mod torch;

@@ -201,7 +201,7 @@ pub fn load_feature_weights(flavour: Flavour, path: Option<&Path>) -> Result<Opt
                 &name,
             )?
         }
-        // The library refuses weights for SIFT with the reason (Extractor::new).
+        // SIFT has no loader: refused here, before any file is read.
         _ => {
             return Err(Error::Config(format!(
                 "--feature-weights {name} given, but --features {} takes no weights (only dog-affnet-hardnet and \

@@ -84,9 +84,8 @@ use crate::core::error::{Error, Result};
 use crate::core::image::GrayImage;
 use crate::features::file::Features;
 use crate::features::laf::Laf;
-use crate::features::nms::order_by_response;
 use crate::features::sift::kornia::patches::{PatchPyramid, PatchSampler};
-use crate::features::sift::opencv;
+use crate::features::sift::{opencv, opencv_strongest};
 
 /// Parameters of OpenGlue's `DoGOpenCVAffNetHardNet` (config/features/dog_opencv_affnet_hardnet.yaml).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -201,14 +200,7 @@ pub fn detect(image: &GrayImage, config: &DogAffNetHardNetConfig) -> Result<Dete
     }
     image.validate("dog-affnet-hardnet input image")?;
     let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);
-    let kps = if config.nms_diameter > 0.0 {
-        opencv::detect_nms(&pyr, config.nms_diameter / 2.0, config.max_keypoints)?
-    } else {
-        let all = opencv::detect(&pyr);
-        let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
-        let limit = if config.max_keypoints == 0 { usize::MAX } else { config.max_keypoints };
-        order_by_response(&resp).into_iter().take(limit).map(|i| all[i]).collect()
-    };
+    let kps = opencv_strongest(&pyr, config.nms_diameter, config.max_keypoints)?;
     Ok(Detections {
         // kornia_moons: an angle < 0 (OpenCV's "not computed") gives an upright LAF.
         lafs: kps

@@ -61,6 +61,25 @@ pub fn opencv_detect_and_compute(image: &GrayImage) -> Result<(Vec<opencv::CvKey
     Ok((kps, desc))
 }
 
+/// OpenGlue's `detect_kpts_opencv` on a built pyramid: the greedy radius NMS of diameter
+/// `nms_diameter` (≤ 0: none), then the `max_keypoints` strongest (0 = all), by decreasing
+/// response with ties in OpenCV's order. Shared by `sift-opencv` and `dog-affnet-hardnet`.
+pub fn opencv_strongest(
+    pyr: &opencv::Pyramid,
+    nms_diameter: f32,
+    max_keypoints: usize,
+) -> Result<Vec<opencv::CvKeypoint>> {
+    if nms_diameter > 0.0 {
+        // Orientations only for the NMS survivors (equal to the full path, see `detect_nms`).
+        opencv::detect_nms(pyr, nms_diameter / 2.0, max_keypoints)
+    } else {
+        let all = opencv::detect(pyr);
+        let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
+        let limit = if max_keypoints == 0 { usize::MAX } else { max_keypoints };
+        Ok(order_by_response(&resp).into_iter().take(limit).map(|i| all[i]).collect())
+    }
+}
+
 /// The `sift-opencv` flavour (see the module docs). `image` holds 8-bit grey levels as f32.
 pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Features> {
     if !config.nms_diameter.is_finite() {
@@ -71,16 +90,7 @@ pub fn sift_opencv(image: &GrayImage, config: &SiftOpencvConfig) -> Result<Featu
     }
     image.validate("sift-opencv input image")?;
     let pyr = opencv::build_pyramid(&image.pixels, image.width, image.height);
-    let kps = if config.nms_diameter > 0.0 {
-        // Orientations only for the NMS survivors (equal to the full path, see `detect_nms`).
-        opencv::detect_nms(&pyr, config.nms_diameter / 2.0, config.max_keypoints)?
-    } else {
-        // No NMS: all keypoints by decreasing response (ties in OpenCV's order), then the top k.
-        let all = opencv::detect(&pyr);
-        let resp: Vec<f32> = all.iter().map(|k| k.response).collect();
-        let limit = if config.max_keypoints == 0 { usize::MAX } else { config.max_keypoints };
-        order_by_response(&resp).into_iter().take(limit).map(|i| all[i]).collect()
-    };
+    let kps = opencv_strongest(&pyr, config.nms_diameter, config.max_keypoints)?;
     // Descriptors only for the survivors (each descriptor depends on its keypoint alone).
     let desc = opencv::describe_all(&pyr, &kps);
     let dim = opencv::DESCRIPTOR_DIM;
